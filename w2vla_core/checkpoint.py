@@ -1,0 +1,137 @@
+"""The checkpoint directory `w2vla-serve --ckpt DIR` and `w2vla-train` share.
+
+    python -c "from w2vla_core.model import W2VLA; W2VLA.from_preset('tiny').save_pretrained('/tmp/w2vla-tiny')"
+
+Layout:
+
+    DIR/config.json          {"format": "w2vla", "version": 1, "model": W2VLAConfig, "extra": {...}}
+    DIR/model.safetensors    weights (tied tensors stored once; the frozen wrist encoder is left out and
+                             referenced by path when `wrist_encoder.checkpoint` points at its own file)
+    DIR/vlm/config.json      the transformers Qwen3VLConfig the VLM was built with
+    DIR/tokenizer/           tokenizer files + preprocessor_config.json (the Qwen-VL image processor)
+    DIR/normalization.json   action/state statistics and modes (when given)
+
+`extra` carries what the trainer knows (step, dataset, losses); the server reads everything else from the model
+config (views, action dim/horizon, control rate, history length/stride, prompt template).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from w2vla_core.config import W2VLAConfig
+from w2vla_core.data.normalization import Normalizer, load_stats, save_stats
+
+logger = logging.getLogger(__name__)
+
+FORMAT, VERSION = "w2vla", 1
+WEIGHTS = "model.safetensors"
+
+
+@dataclass
+class LoadedCheckpoint:
+    model: Any  # W2VLA
+    normalizers: dict[str, Normalizer] = field(default_factory=dict)
+    extra: dict[str, Any] = field(default_factory=dict)
+    path: Path | None = None
+
+
+def _skipped_prefixes(model) -> tuple[str, ...]:
+    # A frozen encoder with its own weights file is referenced, not copied.
+    return ("wrist_encoder.",) if model.cfg.wrist_encoder.checkpoint else ()
+
+
+def _unique_state(model) -> tuple[dict[str, torch.Tensor], list[str]]:
+    """State dict without the skipped prefixes and with every shared storage stored once (tied lm_head)."""
+    skip = _skipped_prefixes(model)
+    seen: dict[tuple[int, int, tuple[int, ...]], str] = {}
+    out: dict[str, torch.Tensor] = {}
+    aliases: list[str] = []
+    for name, t in model.state_dict().items():
+        if skip and name.startswith(skip):
+            continue
+        key = (t.untyped_storage().data_ptr(), t.storage_offset(), tuple(t.shape))
+        if key in seen:
+            aliases.append(name)
+            continue
+        seen[key] = name
+        out[name] = t.detach().contiguous()
+    return out, aliases
+
+
+def save_checkpoint(model, path: str | os.PathLike[str], *, normalizers: dict[str, Normalizer] | None = None,
+                    extra: dict[str, Any] | None = None) -> Path:
+    from safetensors.torch import save_file
+
+    root = Path(path)
+    root.mkdir(parents=True, exist_ok=True)
+    state, aliases = _unique_state(model)
+    tmp = root / (WEIGHTS + ".tmp")
+    save_file(state, str(tmp), metadata={"format": "pt", "aliases": json.dumps(aliases)})
+    os.replace(tmp, root / WEIGHTS)
+    model.vlm.qwen.config.save_pretrained(str(root / "vlm"))
+    model.tokenizer.save_pretrained(str(root / "tokenizer"))
+    model.image_processor.save_pretrained(str(root / "tokenizer"))
+    if normalizers:
+        save_stats(root / "normalization.json", normalizers)
+    doc = {"format": FORMAT, "version": VERSION, "model": model.cfg.to_dict(), "extra": extra or {}}
+    (root / "config.json").write_text(json.dumps(doc, indent=2, sort_keys=True))
+    logger.info("saved checkpoint to %s (%d tensors)", root, len(state))
+    return root
+
+
+def read_config(path: str | os.PathLike[str]) -> tuple[W2VLAConfig, dict[str, Any]]:
+    """Model config and `extra` of a checkpoint directory, without building the model."""
+    root = Path(path)
+    f = root / "config.json"
+    if not f.is_file():
+        raise FileNotFoundError(f"checkpoint: expected {f} (a directory written by w2vla-train), it does not exist")
+    doc = json.loads(f.read_text())
+    if doc.get("format") != FORMAT:
+        raise ValueError(f"checkpoint {f}: expected format {FORMAT!r}, got {doc.get('format')!r}")
+    if doc.get("version") != VERSION:
+        raise ValueError(f"checkpoint {f}: expected version {VERSION}, got {doc.get('version')!r}")
+    return W2VLAConfig.from_dict(doc["model"]), doc.get("extra", {})
+
+
+def load_checkpoint(path: str | os.PathLike[str], device: str | torch.device = "cpu") -> LoadedCheckpoint:
+    from safetensors import safe_open
+    from transformers import Qwen3VLConfig
+
+    from w2vla_core.model import W2VLA
+    from w2vla_core.vlm.tokenizer import load_image_processor, load_tokenizer
+
+    root = Path(path)
+    cfg, extra = read_config(root)
+    tok = load_tokenizer(root / "tokenizer")
+    proc = load_image_processor(root / "tokenizer")
+    qc = Qwen3VLConfig.from_pretrained(str(root / "vlm"))
+    # Build without the original Qwen weights (they are in model.safetensors); the frozen encoder loads its file.
+    model = W2VLA(cfg, tok, proc, qwen_config=qc, load_pretrained=False)
+    if cfg.wrist_encoder.checkpoint:
+        from w2vla_core.wrist.encoder import build_wrist_encoder
+
+        model.wrist_encoder = build_wrist_encoder(cfg.wrist_encoder)
+    weights = root / WEIGHTS
+    with safe_open(str(weights), framework="pt") as f:
+        meta = f.metadata() or {}
+        state = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118 - safe_open has no items()
+    aliases = set(json.loads(meta.get("aliases", "[]")))
+    result = model.load_state_dict(state, strict=False)
+    skip = _skipped_prefixes(model)
+    missing = [k for k in result.missing_keys if k not in aliases and not (skip and k.startswith(skip))]
+    if missing or result.unexpected_keys:
+        raise ValueError(f"checkpoint {weights}: missing keys {missing[:20]}, unexpected keys "
+                         f"{result.unexpected_keys[:20]} (the model config and the weights disagree)")
+    norm_file = root / "normalization.json"
+    normalizers = load_stats(norm_file) if norm_file.is_file() else {}
+    model.to(device)
+    model.eval()
+    return LoadedCheckpoint(model=model, normalizers=normalizers, extra=extra, path=root)

@@ -1,0 +1,174 @@
+"""W2-VLA: Qwen3-VL + latent tokens, frozen V-JEPA 2.1 wrist encoder, future-wrist predictor, Q-Former adapter and
+a DiT flow-matching action head (paper §3, Appendix B).
+
+    python -c "from w2vla_core.model import W2VLA; from w2vla_core.batch import random_batch; \
+m = W2VLA.from_preset('tiny'); print(m(random_batch(m.cfg, 2)))"
+
+One control step (training and serving share every module; only the losses differ):
+
+    [V, P, I, Q (, R)] --Qwen3-VL--> final states --roles--> S_t = states[Q], H_act = states[V, I, Q]
+    wrist history --V-JEPA (frozen)--> Z_hist ;  G_psi(Z_hist, S_t) -> Z_hat_fut
+    A_omega(sg(Z_hat_fut)) -> C_w ;  C_t = [H_act | C_w] (with its padding mask)
+    DiT velocity field on C_t -> L_act (training) or Euler integration -> normalized chunk (inference)
+
+Losses: L = L_act + lambda_cot L_cot + lambda_wrist L_wrist, with L_wrist = |Z_hat_fut - sg(E(future clip))|_1.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from w2vla_core.action_head.flow_head import FlowMatchingActionHead
+from w2vla_core.adapter.qformer import WristContextAdapter
+from w2vla_core.batch import Batch
+from w2vla_core.config import W2VLAConfig, get_config
+from w2vla_core.vlm.backbone import QwenVLBackbone, tokens_per_image
+from w2vla_core.vlm.prompt import ACTION_CONTEXT_ROLES, ROLE_LATENT, PromptBatch, PromptBuilder
+from w2vla_core.vlm.tokenizer import SpecialIds, build_image_processor, build_tiny_tokenizer, load_tokenizer
+from w2vla_core.wrist.encoder import build_wrist_encoder
+from w2vla_core.wrist.predictor import WristPredictor
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass
+class Encoded:
+    """Everything the action head needs for one batch, plus the intermediate states tests look at."""
+
+    prompt: PromptBatch
+    hidden: torch.Tensor  # (B, L, d) VLM final-layer states, float32
+    latents: torch.Tensor  # (B, K, d) S_t
+    h_act: torch.Tensor  # (B, L_act, d) visual + instruction + latent states, compacted
+    h_act_mask: torch.Tensor  # (B, L_act) bool, True = real position
+    h_act_positions: torch.Tensor  # (B, L_act) long, sequence index of each kept state (-1 = padding)
+    wrist_hist: torch.Tensor  # (B, T', V*N, D_w) encoded history
+    predicted: torch.Tensor  # (B, T', V*N, D_w) Z_hat_fut
+    wrist_context: torch.Tensor  # (B, M, d) C_w
+    context: torch.Tensor  # (B, L_act + M, d) C_t
+    context_mask: torch.Tensor  # (B, L_act + M) bool
+
+
+def select_positions(hidden: torch.Tensor, keep: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Gather the kept positions of each row, in order, right-padded: (B, L, d), (B, L) -> (B, L', d), mask, index."""
+    counts = keep.sum(1)  # (B,)
+    width = int(counts.max())
+    # Stable sort puts kept positions first, in their original order.
+    order = torch.sort((~keep).to(torch.int8), dim=1, stable=True).indices[:, :width]  # (B, L')
+    mask = torch.arange(width, device=hidden.device).unsqueeze(0) < counts.unsqueeze(1)  # (B, L')
+    out = torch.gather(hidden, 1, order.unsqueeze(-1).expand(-1, -1, hidden.shape[-1]))
+    out = out * mask.unsqueeze(-1).to(out.dtype)
+    return out, mask, torch.where(mask, order, torch.full_like(order, -1))
+
+
+class W2VLA(nn.Module):
+    def __init__(self, cfg: W2VLAConfig, tokenizer=None, image_processor=None, *, qwen_config=None,
+                 load_pretrained: bool = True) -> None:
+        super().__init__()
+        self.cfg = cfg
+        if tokenizer is None:
+            tokenizer = load_tokenizer(cfg.vlm.pretrained_path) if cfg.vlm.pretrained_path else build_tiny_tokenizer()
+        self.tokenizer = tokenizer
+        self.image_processor = image_processor or build_image_processor(cfg.vlm)
+        special = SpecialIds.from_tokenizer(tokenizer)
+        self.vlm = QwenVLBackbone(cfg.vlm, special, qwen_config=qwen_config, load_weights=load_pretrained)
+        d = self.vlm.hidden_size
+        self.prompts = PromptBuilder(tokenizer, special, num_views=len(cfg.vlm_views),
+                                     tokens_per_image=tokens_per_image(cfg.vlm),
+                                     num_latent_tokens=cfg.vlm.num_latent_tokens, prompt_template=cfg.prompt_template)
+        we = cfg.wrist_encoder
+        if not load_pretrained and we.checkpoint:
+            we = dataclasses.replace(we, checkpoint=None)  # weights come from the W2-VLA checkpoint or stay meta
+        self.wrist_encoder = build_wrist_encoder(we)
+        self.predictor = WristPredictor(cfg.predictor, wrist_dim=we.embed_dim, interface_dim=d,
+                                        num_interface=cfg.vlm.num_latent_tokens, num_steps=cfg.latent_steps,
+                                        tokens_per_step=we.tokens_per_step * len(cfg.wrist_views))
+        self.adapter = WristContextAdapter(cfg.adapter, in_dim=we.embed_dim, out_dim=d)
+        self.action_head = FlowMatchingActionHead(cfg.action_head, context_dim=d)
+
+    @classmethod
+    def from_preset(cls, name: str, **overrides) -> W2VLA:
+        return cls(dataclasses.replace(get_config(name), **overrides))
+
+    @property
+    def device(self) -> torch.device:
+        return self.vlm.latent_tokens.device
+
+    # ----------------------------------------------------------------------------------------------- encoding
+    def encode_wrist(self, clips: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Wrist clips name -> (B, 3, h, H, W) -> frozen V-JEPA tokens (B, T', V*N, D_w), views concatenated per step."""
+        views = self.cfg.wrist_views
+        b = clips[views[0]].shape[0]
+        x = torch.cat([clips[v] for v in views], dim=0).float()  # (V*B, 3, h, H, W)
+        z = self.wrist_encoder(x)  # (V*B, T', N, D_w), no grad
+        z = z.view(len(views), b, *z.shape[1:])  # (V, B, T', N, D_w)
+        return z.permute(1, 2, 0, 3, 4).flatten(2, 3)  # (B, T', V*N, D_w)
+
+    def encode(self, batch: Batch, *, with_cot: bool = False) -> Encoded:
+        cfg = self.cfg
+        prompt = self.prompts.build(batch.instructions, batch.cot if with_cot else None).to(self.device)
+        images = torch.stack([batch.images[v] for v in cfg.vlm_views], dim=1)  # (B, V, 3, H, W)
+        hidden = self.vlm(prompt, images.to(self.device)).float()  # (B, L, d)
+        b, k = hidden.shape[0], cfg.vlm.num_latent_tokens
+        latents = hidden[prompt.roles == ROLE_LATENT].view(b, k, -1)  # (B, K, d) S_t
+        h_act, h_mask, h_pos = select_positions(hidden, prompt.role_mask(*ACTION_CONTEXT_ROLES))
+        wrist_hist = self.encode_wrist(batch.wrist_history)  # (B, T', V*N, D_w)
+        predicted = self.predictor(wrist_hist, latents)  # (B, T', V*N, D_w)
+        wrist_ctx = self.adapter(predicted)  # (B, M, d); the adapter detaches its input
+        context = torch.cat([h_act, wrist_ctx], dim=1)  # (B, L_act + M, d) C_t
+        mask = torch.cat([h_mask, torch.ones(wrist_ctx.shape[:2], dtype=torch.bool, device=h_mask.device)], dim=1)
+        return Encoded(prompt, hidden, latents, h_act, h_mask, h_pos, wrist_hist, predicted, wrist_ctx, context, mask)
+
+    # ----------------------------------------------------------------------------------------------- training
+    def wrist_loss(self, predicted: torch.Tensor, future: dict[str, torch.Tensor]) -> torch.Tensor:
+        """L1 between predicted latents and sg(E(future clip)), mean over tokens/channels, optional step discount."""
+        with torch.no_grad():
+            target = self.encode_wrist(future).detach()  # (B, T', V*N, D_w)
+        err = (predicted - target).abs().mean(dim=(0, 2, 3))  # (T',)
+        gamma = self.cfg.loss.wrist_step_discount
+        w = gamma ** torch.arange(err.shape[0], device=err.device, dtype=err.dtype)
+        return (err * w).sum() / w.sum()
+
+    def forward(self, batch: Batch, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+        """Training losses {act, wrist, cot, total} for a batch with targets (normalized actions)."""
+        batch.validate(self.cfg, training=True)
+        lc = self.cfg.loss
+        use_cot = lc.lambda_cot > 0 and batch.cot is not None and any(batch.cot)
+        enc = self.encode(batch, with_cot=use_cot)
+        act = self.action_head.loss(enc.context, enc.context_mask, batch.actions.to(self.device),
+                                    state=None if batch.state is None else batch.state.to(self.device),
+                                    action_mask=None if batch.action_mask is None else batch.action_mask.to(self.device),
+                                    generator=generator)
+        zero = act.new_zeros(())
+        wrist = self.wrist_loss(enc.predicted, batch.wrist_future) if lc.lambda_wrist > 0 else zero
+        cot = self.vlm.cot_loss(enc.hidden, enc.prompt) if use_cot else zero
+        total = act + lc.lambda_cot * cot + lc.lambda_wrist * wrist
+        return {"act": act, "wrist": wrist, "cot": cot, "total": total}
+
+    # ----------------------------------------------------------------------------------------------- inference
+    @torch.no_grad()
+    def predict_chunk(self, batch: Batch, *, num_steps: int | None = None, noise: torch.Tensor | None = None,
+                      generator: torch.Generator | None = None) -> torch.Tensor:
+        """Normalized action chunk (B, H_a, A): one VLM forward over [V, P, I, Q], no CoT decoding, no future frames."""
+        batch.validate(self.cfg)
+        enc = self.encode(batch, with_cot=False)
+        state = None if batch.state is None else batch.state.to(self.device)
+        return self.action_head.sample(enc.context, enc.context_mask, state=state, num_steps=num_steps, noise=noise,
+                                       generator=generator)
+
+    # ----------------------------------------------------------------------------------------------- checkpoints
+    def save_pretrained(self, path: str | Path, **kwargs) -> Path:
+        from w2vla_core.checkpoint import save_checkpoint
+
+        return save_checkpoint(self, path, **kwargs)
+
+    @classmethod
+    def from_pretrained(cls, path: str | Path, device: str | torch.device = "cpu") -> W2VLA:
+        from w2vla_core.checkpoint import load_checkpoint
+
+        return load_checkpoint(path, device=device).model

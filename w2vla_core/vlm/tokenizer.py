@@ -1,0 +1,111 @@
+"""Tokenizer and image processor for the VLM, built in code for the `tiny` preset or loaded from a local folder.
+
+    python -c "from w2vla_core.vlm.tokenizer import build_tiny_tokenizer; t = build_tiny_tokenizer(); print(len(t))"
+
+The `tiny` preset cannot fetch Qwen's tokenizer, so it gets a byte-level BPE (256 byte tokens, no merges) with the
+special tokens the Qwen3-VL prompt needs. Both the tokenizer and the image processor are saved into every checkpoint
+so that training and serving use the same ones. Real checkpoints load them from the Qwen3-VL folder (local only).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+from transformers import PreTrainedTokenizerFast
+from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil
+
+from w2vla_core.config import VLMConfig
+
+logger = logging.getLogger(__name__)
+
+IM_START = "<|im_start|>"
+IM_END = "<|im_end|>"
+PAD = "<|endoftext|>"
+VISION_START = "<|vision_start|>"
+VISION_END = "<|vision_end|>"
+IMAGE_PAD = "<|image_pad|>"
+VIDEO_PAD = "<|video_pad|>"
+# Placeholder id at the K latent positions; its embedding is replaced by the learned latent tokens.
+LATENT_PAD = "<|latent_pad|>"
+SPECIAL_TOKENS = (PAD, IM_START, IM_END, VISION_START, VISION_END, IMAGE_PAD, VIDEO_PAD, LATENT_PAD)
+# Qwen's public processor statistics (mean = std = 0.5; model_anchors §5.1).
+QWEN_IMAGE_MEAN = (0.5, 0.5, 0.5)
+QWEN_IMAGE_STD = (0.5, 0.5, 0.5)
+
+
+@dataclass(frozen=True)
+class SpecialIds:
+    """Token ids the prompt builder and the model need."""
+
+    pad: int
+    im_start: int
+    im_end: int
+    vision_start: int
+    vision_end: int
+    image_pad: int
+    video_pad: int
+    latent_pad: int
+
+    @classmethod
+    def from_tokenizer(cls, tok: PreTrainedTokenizerFast) -> SpecialIds:
+        ids = {}
+        for name, text in zip(cls.__dataclass_fields__, SPECIAL_TOKENS, strict=True):
+            tid = tok.convert_tokens_to_ids(text)
+            if tid is None or tid == tok.unk_token_id:
+                raise ValueError(f"tokenizer: expected special token {text!r} in the vocabulary, it is missing")
+            ids[name] = tid
+        return cls(**ids)
+
+
+def _bytes_to_unicode() -> dict[int, str]:
+    """GPT-2's reversible byte -> printable-character map used by byte-level BPE."""
+    bs = list(range(ord("!"), ord("~") + 1)) + list(range(ord("¡"), ord("¬") + 1)) + list(range(ord("®"), ord("ÿ") + 1))
+    cs = bs[:]
+    n = 0
+    for b in range(256):
+        if b not in bs:
+            bs.append(b)
+            cs.append(256 + n)
+            n += 1
+    return dict(zip(bs, (chr(c) for c in cs), strict=True))
+
+
+def build_tiny_tokenizer() -> PreTrainedTokenizerFast:
+    """A byte-level BPE tokenizer with no merges (every UTF-8 byte is a token) plus Qwen's special tokens."""
+    from tokenizers import Tokenizer, decoders, models, pre_tokenizers
+
+    vocab = {ch: i for i, ch in enumerate(_bytes_to_unicode().values())}
+    core = Tokenizer(models.BPE(vocab=vocab, merges=[], unk_token=None))
+    core.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False, use_regex=True)
+    core.decoder = decoders.ByteLevel()
+    tok = PreTrainedTokenizerFast(tokenizer_object=core, pad_token=PAD, eos_token=IM_END,
+                                  additional_special_tokens=[t for t in SPECIAL_TOKENS if t not in (PAD, IM_END)])
+    tok.padding_side = "right"
+    return tok
+
+
+def build_image_processor(cfg: VLMConfig) -> Qwen2VLImageProcessorPil:
+    """The Qwen-VL image processor configured explicitly from the VLM config (no hub lookup)."""
+    return Qwen2VLImageProcessorPil(
+        patch_size=cfg.patch_size, temporal_patch_size=cfg.temporal_patch_size, merge_size=cfg.spatial_merge_size,
+        size={"shortest_edge": cfg.min_pixels, "longest_edge": 16384 * 1024},
+        image_mean=list(QWEN_IMAGE_MEAN), image_std=list(QWEN_IMAGE_STD), do_convert_rgb=True)
+
+
+def load_tokenizer(path: str | Path) -> PreTrainedTokenizerFast:
+    """Load a tokenizer from a local folder and make sure it knows the latent placeholder token."""
+    from transformers import AutoTokenizer
+
+    tok = AutoTokenizer.from_pretrained(str(path), local_files_only=True)
+    if LATENT_PAD not in tok.get_vocab():
+        tok.add_special_tokens({"additional_special_tokens": [LATENT_PAD]})  # a spare row of the 151936 (anchors §5.1)
+        logger.info("added %s to the tokenizer from %s (id %d)", LATENT_PAD, path, tok.convert_tokens_to_ids(LATENT_PAD))
+    tok.padding_side = "right"
+    return tok
+
+
+def load_image_processor(path: str | Path) -> Qwen2VLImageProcessorPil:
+    """Load the image processor config saved beside a checkpoint (PIL backend; torchvision is not required)."""
+    return Qwen2VLImageProcessorPil.from_pretrained(str(path), local_files_only=True)
