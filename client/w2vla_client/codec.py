@@ -1,0 +1,206 @@
+"""numpy / dataclasses <-> protobuf messages of `proto/w2vla/v1/policy.proto`.
+
+    >>> import numpy as np
+    >>> from w2vla_client import codec
+    >>> t = codec.encode_tensor(np.arange(6, dtype=np.float32).reshape(2, 3))
+    >>> codec.decode_tensor(t, "x").shape
+    (2, 3)
+
+Besides the transports, this is the only module that touches `*_pb2`. Decoding validates at the edge: a dtype
+outside the allow-list, a shape that does not match the byte count, or an oversized tensor raises
+`InvalidObservationError` naming the field, what was expected and what came. Arrays are decoded with
+`np.frombuffer` (no copy, read-only); callers copy when they keep them.
+"""
+
+from __future__ import annotations
+
+from typing import Dict, Mapping, Optional
+
+import numpy as np
+
+from w2vla_client import errors
+from w2vla_client.proto.w2vla.v1 import policy_pb2 as pb
+from w2vla_client.types import ActionChunk, Metadata, Observation, RTCRequest, Session, StageTimings
+
+# dtypes a tensor may carry on the wire (numpy `dtype.str`); never object arrays.
+ALLOWED_DTYPES = frozenset({"|u1", "|i1", "<u2", "<i2", "<i4", "<i8", "<f2", "<f4", "<f8", "|b1"})
+# Upper bound on one tensor's payload; the transports cap whole messages separately.
+MAX_TENSOR_BYTES = 64 * 1024 * 1024
+
+
+def encode_tensor(a: np.ndarray, out: Optional[pb.Tensor] = None) -> pb.Tensor:
+    a = np.asarray(a)
+    if a.dtype.byteorder == ">" or (a.dtype.byteorder == "=" and not np.little_endian):
+        a = a.astype(a.dtype.newbyteorder("<"))
+    t = out if out is not None else pb.Tensor()
+    t.dtype = a.dtype.str
+    del t.shape[:]
+    t.shape.extend(a.shape)
+    t.data = np.ascontiguousarray(a).tobytes()
+    return t
+
+
+def decode_tensor(t: pb.Tensor, field: str) -> np.ndarray:
+    """Tensor message -> read-only numpy array; raises InvalidObservationError naming `field`."""
+    if t.dtype not in ALLOWED_DTYPES:
+        raise errors.InvalidObservationError(
+            f"{field}: expected dtype one of {sorted(ALLOWED_DTYPES)}, got {t.dtype!r}", field=field,
+            expected=f"dtype in {sorted(ALLOWED_DTYPES)}", got=repr(t.dtype))
+    shape = tuple(int(s) for s in t.shape)
+    if any(s < 0 for s in shape):
+        raise errors.InvalidObservationError(f"{field}: expected a non-negative shape, got {shape}", field=field,
+                                             expected="non-negative shape", got=str(shape))
+    dt = np.dtype(t.dtype)
+    n = int(np.prod(shape, dtype=np.int64)) if shape else 1
+    if n * dt.itemsize != len(t.data):
+        raise errors.InvalidObservationError(
+            f"{field}: expected {n * dt.itemsize} bytes for shape {shape} {t.dtype}, got {len(t.data)}",
+            field=field, expected=f"{n * dt.itemsize} bytes", got=f"{len(t.data)} bytes")
+    if len(t.data) > MAX_TENSOR_BYTES:
+        raise errors.InvalidObservationError(f"{field}: expected at most {MAX_TENSOR_BYTES} bytes, got {len(t.data)}",
+                                             field=field, expected=f"<= {MAX_TENSOR_BYTES} bytes",
+                                             got=f"{len(t.data)} bytes")
+    return np.frombuffer(t.data, dtype=dt).reshape(shape)
+
+
+def _encode_map(d: Mapping[str, np.ndarray], out) -> None:
+    for k, v in d.items():
+        encode_tensor(v, out[k])
+
+
+def _decode_map(m, field: str) -> Dict[str, np.ndarray]:
+    return {k: decode_tensor(v, f"{field}[{k!r}]") for k, v in m.items()}
+
+
+# ----------------------------------------------------------------------------------------------- observation
+def encode_observation(obs: Observation) -> pb.Observation:
+    m = pb.Observation(session_id=obs.session_id, step=int(obs.step), timestamp=float(obs.timestamp),
+                       instruction=obs.instruction, stateless=obs.stateless)
+    _encode_map(obs.images, m.images)
+    if obs.state is not None:
+        encode_tensor(np.asarray(obs.state), m.state)
+    _encode_map(obs.wrist_history, m.wrist_history)
+    if obs.rtc is not None:
+        r = obs.rtc
+        m.rtc.CopyFrom(pb.RTCRequest(delay_steps=r.delay_steps, executed_steps=r.executed_steps,
+                                     prev_chunk_start_step=r.prev_chunk_start_step, mode=r.mode,
+                                     max_guidance=r.max_guidance))
+    return m
+
+
+def decode_observation(m: pb.Observation) -> Observation:
+    rtc = None
+    if m.HasField("rtc"):
+        r = m.rtc
+        rtc = RTCRequest(delay_steps=r.delay_steps, executed_steps=r.executed_steps,
+                         prev_chunk_start_step=r.prev_chunk_start_step, mode=r.mode or "vjp",
+                         max_guidance=r.max_guidance)
+    return Observation(
+        images=_decode_map(m.images, "images"), instruction=m.instruction,
+        state=decode_tensor(m.state, "state") if m.HasField("state") else None, session_id=m.session_id,
+        step=m.step, timestamp=m.timestamp, wrist_history=_decode_map(m.wrist_history, "wrist_history"),
+        stateless=m.stateless, rtc=rtc)
+
+
+def observation_from_dict(d: Mapping, *, session_id: str = "", step: int = 0, timestamp: float = 0.0) -> Observation:
+    """The robot-friendly dict `{"images": {...}, "state": ..., "prompt"|"instruction": ...}` -> Observation."""
+    if not isinstance(d, Mapping):
+        raise errors.InvalidObservationError(f"observation: expected a dict or Observation, got {type(d).__name__}",
+                                             field="observation", expected="dict or Observation",
+                                             got=type(d).__name__)
+    known = {"images", "state", "prompt", "instruction", "wrist_history", "step", "timestamp"}
+    unknown = sorted(set(d) - known)
+    if unknown:
+        raise errors.InvalidObservationError(f"observation: unknown keys {unknown}; expected a subset of "
+                                             f"{sorted(known)}", field="observation", expected=str(sorted(known)),
+                                             got=str(unknown))
+    images = d.get("images")
+    if not isinstance(images, Mapping) or not images:
+        raise errors.InvalidObservationError("images: expected a non-empty dict of view name -> HxWx3 uint8",
+                                             field="images", expected="dict view -> (H, W, 3) uint8",
+                                             got=type(images).__name__)
+    state = d.get("state")
+    return Observation(images={k: np.asarray(v) for k, v in images.items()},
+                       instruction=str(d.get("prompt", d.get("instruction", ""))),
+                       state=None if state is None else np.asarray(state, dtype=np.float32),
+                       session_id=session_id, step=int(d.get("step", step)),
+                       timestamp=float(d.get("timestamp", timestamp)),
+                       wrist_history={k: np.asarray(v) for k, v in (d.get("wrist_history") or {}).items()},
+                       stateless=bool(d.get("wrist_history")))
+
+
+# ----------------------------------------------------------------------------------------------- chunk
+def encode_timings(t: StageTimings) -> pb.StageTimings:
+    return pb.StageTimings(queue_ms=t.queue_ms, preprocess_ms=t.preprocess_ms, vlm_ms=t.vlm_ms,
+                           wrist_encoder_ms=t.wrist_encoder_ms, predictor_adapter_ms=t.predictor_adapter_ms,
+                           action_head_ms=t.action_head_ms, postprocess_ms=t.postprocess_ms, total_ms=t.total_ms,
+                           batch_size=t.batch_size)
+
+
+def decode_timings(m: pb.StageTimings) -> StageTimings:
+    return StageTimings(queue_ms=m.queue_ms, preprocess_ms=m.preprocess_ms, vlm_ms=m.vlm_ms,
+                        wrist_encoder_ms=m.wrist_encoder_ms, predictor_adapter_ms=m.predictor_adapter_ms,
+                        action_head_ms=m.action_head_ms, postprocess_ms=m.postprocess_ms, total_ms=m.total_ms,
+                        batch_size=m.batch_size)
+
+
+def encode_chunk(c: ActionChunk) -> pb.ActionChunk:
+    m = pb.ActionChunk(start_step=c.start_step, timings=encode_timings(c.timings), server_time=c.server_time,
+                       session_id=c.session_id, request_id=c.request_id, session_recreated=c.session_recreated)
+    encode_tensor(np.asarray(c.actions, dtype=np.float32), m.actions)
+    return m
+
+
+def decode_chunk(m: pb.ActionChunk) -> ActionChunk:
+    actions = decode_tensor(m.actions, "actions")
+    if actions.ndim != 2:
+        raise errors.InferenceError(f"actions: expected a (H, A) array from the server, got shape {actions.shape}")
+    return ActionChunk(actions=actions, start_step=m.start_step, timings=decode_timings(m.timings),
+                       server_time=m.server_time, session_id=m.session_id, request_id=m.request_id,
+                       session_recreated=m.session_recreated)
+
+
+# ----------------------------------------------------------------------------------------------- metadata, sessions
+def encode_metadata(md: Metadata) -> pb.Metadata:
+    return pb.Metadata(model_id=md.model_id, action_dim=md.action_dim, action_horizon=md.action_horizon,
+                       control_hz=md.control_hz, image_size=md.image_size, wrist_image_size=md.wrist_image_size,
+                       main_views=list(md.main_views), wrist_views=list(md.wrist_views),
+                       required_views=list(md.required_views), history_len=md.history_len,
+                       history_stride=md.history_stride, state_dim=md.state_dim, server_version=md.server_version,
+                       session_ttl_s=md.session_ttl_s, max_sessions=md.max_sessions)
+
+
+def decode_metadata(m: pb.Metadata) -> Metadata:
+    return Metadata(model_id=m.model_id, action_dim=m.action_dim, action_horizon=m.action_horizon,
+                    control_hz=m.control_hz, image_size=m.image_size, wrist_image_size=m.wrist_image_size,
+                    main_views=tuple(m.main_views), wrist_views=tuple(m.wrist_views),
+                    required_views=tuple(m.required_views), history_len=m.history_len,
+                    history_stride=m.history_stride, state_dim=m.state_dim, server_version=m.server_version,
+                    session_ttl_s=m.session_ttl_s, max_sessions=m.max_sessions)
+
+
+def metadata_to_dict(md: Metadata) -> dict:
+    d = dict(md.__dict__)
+    for k in ("main_views", "wrist_views", "required_views"):
+        d[k] = list(d[k])
+    return d
+
+
+def encode_session(s: Session) -> pb.Session:
+    return pb.Session(session_id=s.session_id, next_step=s.next_step, ttl_s=s.ttl_s)
+
+
+def decode_session(m: pb.Session) -> Session:
+    return Session(session_id=m.session_id, next_step=m.next_step, ttl_s=m.ttl_s)
+
+
+# ----------------------------------------------------------------------------------------------- errors
+def encode_error(e: errors.W2VLAError) -> pb.Error:
+    code = pb.ErrorCode.Value(e.code) if e.code in pb.ErrorCode.keys() else pb.INTERNAL
+    return pb.Error(code=code, message=e.message, field=e.field, expected=e.expected, got=e.got,
+                    request_id=e.request_id, session_id=e.session_id)
+
+
+def decode_error(m: pb.Error) -> errors.W2VLAError:
+    return errors.from_code(pb.ErrorCode.Name(m.code), m.message, field=m.field, expected=m.expected, got=m.got,
+                            request_id=m.request_id, session_id=m.session_id)
