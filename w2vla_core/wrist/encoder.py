@@ -20,7 +20,7 @@ import torch
 import torch.nn as nn
 
 from w2vla_core.config import WristEncoderConfig
-from w2vla_core.wrist.vjepa21 import VJEPA21Encoder
+from w2vla_core.wrist.vjepa21 import VJEPA21Encoder, check_clip_layout
 
 logger = logging.getLogger(__name__)
 
@@ -101,18 +101,7 @@ class HFVJEPA2Encoder(nn.Module):
                            (cfg.depth, cfg.num_heads), (hf.num_hidden_layers, hf.num_attention_heads))
 
     def _check_clip(self, clip: Any) -> None:
-        if not isinstance(clip, torch.Tensor) or not clip.is_floating_point():
-            got = f"{clip.dtype} tensor" if isinstance(clip, torch.Tensor) else type(clip).__name__
-            raise ValueError(f"wrist clip: expected a float tensor in [0, 1], got {got}")
-        if clip.ndim != 5:
-            raise ValueError(f"wrist clip: expected shape [B, 3, T, H, W] (5 dims), got {tuple(clip.shape)}")
-        _, c, t, h, w = clip.shape
-        if c != 3:
-            raise ValueError(f"wrist clip channels (dim 1 of [B, 3, T, H, W]): expected 3, got {c} "
-                             f"(shape {tuple(clip.shape)})")
-        if not (t == 1 or (t > 0 and t % self.tubelet_size == 0)):
-            raise ValueError(f"wrist clip frames T (dim 2): expected 1 or a positive multiple of "
-                             f"tubelet_size = {self.tubelet_size}, got {t}")
+        _, _, _, h, w = check_clip_layout(clip, self.tubelet_size)
         if h != self.crop_size or w != self.crop_size:
             raise ValueError(f"wrist clip H x W (dims 3, 4): expected {self.crop_size} x {self.crop_size} "
                              f"(transformers VJEPA2 crop_size), got {h} x {w}")

@@ -206,6 +206,23 @@ def clean_official_key(key: str) -> str:
     return key
 
 
+def check_clip_layout(clip: Any, tubelet_size: int) -> tuple[int, int, int, int, int]:
+    """Validate a wrist clip `[B, 3, T, H, W]` float tensor (T = 1 or a multiple of the tubelet); return its shape."""
+    if not isinstance(clip, torch.Tensor) or not clip.is_floating_point():
+        got = f"{clip.dtype} tensor" if isinstance(clip, torch.Tensor) else type(clip).__name__
+        raise ValueError(f"wrist clip: expected a float tensor in [0, 1], got {got}")
+    if clip.ndim != 5:
+        raise ValueError(f"wrist clip: expected shape [B, 3, T, H, W] (5 dims), got {tuple(clip.shape)}")
+    b, c, t, h, w = clip.shape
+    if c != 3:
+        raise ValueError(f"wrist clip channels (dim 1 of [B, 3, T, H, W]): expected 3, got {c} "
+                         f"(shape {tuple(clip.shape)})")
+    if not (t == 1 or (t > 0 and t % tubelet_size == 0)):
+        raise ValueError(f"wrist clip frames T (dim 2): expected 1 or a positive multiple of "
+                         f"tubelet_size = {tubelet_size}, got {t}")
+    return b, c, t, h, w
+
+
 class VJEPA21Encoder(nn.Module):
     """V-JEPA 2.1 ViT encoder: clip [B, 3, T, H, W] in [0, 1] -> tokens [B, T_lat, H/p * W/p, D].
 
@@ -255,18 +272,7 @@ class VJEPA21Encoder(nn.Module):
     # ----------------------------------------------------------------------------------- forward
 
     def _check_clip(self, clip: Any) -> None:
-        if not isinstance(clip, torch.Tensor) or not clip.is_floating_point():
-            got = f"{clip.dtype} tensor" if isinstance(clip, torch.Tensor) else type(clip).__name__
-            raise ValueError(f"wrist clip: expected a float tensor in [0, 1], got {got}")
-        if clip.ndim != 5:
-            raise ValueError(f"wrist clip: expected shape [B, 3, T, H, W] (5 dims), got {tuple(clip.shape)}")
-        _, c, t, h, w = clip.shape
-        if c != 3:
-            raise ValueError(f"wrist clip channels (dim 1 of [B, 3, T, H, W]): expected 3, got {c} "
-                             f"(shape {tuple(clip.shape)})")
-        if not (t == 1 or (t > 0 and t % self.tubelet_size == 0)):
-            raise ValueError(f"wrist clip frames T (dim 2): expected 1 or a positive multiple of "
-                             f"tubelet_size = {self.tubelet_size}, got {t}")
+        _, _, _, h, w = check_clip_layout(clip, self.tubelet_size)
         for name, n in (("height H (dim 3)", h), ("width W (dim 4)", w)):
             if n < self.patch_size or n % self.patch_size != 0:
                 raise ValueError(f"wrist clip {name}: expected a positive multiple of patch_size = "
