@@ -1,0 +1,261 @@
+"""Meta-World adapter, layouts, registry and ``w2vla-sim record`` (CPU, EGL offscreen, a few seconds).
+
+    MUJOCO_GL=egl python -m pytest tests/test_sim.py -q
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from typing import ClassVar
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np
+import pytest
+
+pytest.importorskip("metaworld")
+mujoco = pytest.importorskip("mujoco")
+
+from w2vla_sim.envs import list_envs, make_env
+from w2vla_sim.layouts import TRAIN_SEED_BASE, eval_seeds, layout_seed, layout_seeds, load_used_seeds, split_of_seed
+from w2vla_sim.metaworld_env import MetaWorldEnv, fixed_layouts, instruction_for
+from w2vla_sim.record import record, run_expert_episode
+
+SIZE = 48
+
+
+class StandInWriter:
+    """Minimal stand-in with the LeRobotWriter API (root, fps, features, robot_type, use_videos)."""
+
+    instances: ClassVar[list[StandInWriter]] = []
+
+    def __init__(self, root, *, fps, features, robot_type="unknown", use_videos=False):
+        self.root, self.fps, self.features = root, fps, features
+        self.robot_type, self.use_videos = robot_type, use_videos
+        self.episodes: list[tuple[dict[str, np.ndarray], str]] = []
+        self.finalized = False
+        StandInWriter.instances.append(self)
+
+    def add_episode(self, frames, task):
+        assert not self.finalized
+        assert set(frames) == set(self.features), (sorted(frames), sorted(self.features))
+        self.episodes.append((frames, task))
+        return len(self.episodes) - 1
+
+    def finalize(self):
+        self.finalized = True
+        return self.root
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = MetaWorldEnv("pick-place-v3", size=SIZE)
+    yield e
+    e.close()
+
+
+# ---------------------------------------------------------------- adapter
+
+def test_reset_step_shapes_and_dtypes(env):
+    obs = env.reset(layout_seed("train", 0))
+    assert set(obs) == {"images", "state", "prompt"}
+    assert set(obs["images"]) == {"main", "wrist"}
+    for img in obs["images"].values():
+        assert img.shape == (SIZE, SIZE, 3) and img.dtype == np.uint8 and img.flags["C_CONTIGUOUS"]
+        assert img.std() > 1.0  # a real picture, not a blank buffer
+    assert obs["state"].shape == (4,) and obs["state"].dtype == np.float32
+    np.testing.assert_allclose(obs["state"], env.raw_obs[:4].astype(np.float32))
+    assert obs["prompt"] == "pick up the puck and place it at the goal"
+    out = env.step(np.array([0.5, 0.0, 0.0, -1.0]))
+    obs2, reward, terminated, truncated, info = out
+    assert isinstance(reward, float) and isinstance(info["success"], bool)
+    assert terminated is False and truncated is False and env.steps == 1
+    assert obs2["state"][0] > obs["state"][0]  # +x moved the hand
+    with pytest.raises(ValueError, match="4 values"):
+        env.step(np.zeros(3))
+
+
+def test_spec(env):
+    s = env.spec
+    assert s.name == "metaworld/pick-place-v3" and s.fps == pytest.approx(80.0)
+    assert s.views == ("main", "wrist") and s.wrist_views == ("wrist",) and s.image_size == (SIZE, SIZE)
+    assert s.state_dim == 4 and s.action_dim == 4 and s.robot_type == "sawyer" and s.max_episode_steps == 500
+    feats = s.lerobot_features()
+    assert feats["observation.images.main"] == {"dtype": "image", "shape": [SIZE, SIZE, 3],
+                                                "names": ["height", "width", "channels"]}
+    assert feats["observation.state"]["shape"] == [4] and feats["action"]["dtype"] == "float32"
+
+
+def test_main_view_upright_and_wrist_unflipped(env):
+    obs = env.reset(layout_seed("train", 1))
+    data = env.unwrapped.data
+    raw_corner = env.renderer.render(data, "corner", flip=False)
+    raw_wrist = env.renderer.render(data, "gripperPOV", flip=False)
+    np.testing.assert_array_equal(obs["images"]["main"], np.flipud(raw_corner))
+    np.testing.assert_array_equal(obs["images"]["wrist"], raw_wrist)
+    assert not np.array_equal(raw_corner, np.flipud(raw_corner))
+    # Why the flip: the `corner` camera is mounted upside-down (its image-up axis points down in the world),
+    # while `gripperPOV`'s points up, so only the main view needs flipping for world-up to be image-up.
+    model = env.unwrapped.model
+    up_z = {c: data.cam_xmat[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, c)].reshape(3, 3)[2, 1]
+            for c in ("corner", "gripperPOV")}
+    assert up_z["corner"] < -0.5 and up_z["gripperPOV"] > 0.0
+    assert env.flip_main is True
+
+
+def test_fast_render_settings_applied(env):
+    env.reset(layout_seed("train", 0))
+    model = env.unwrapped.model
+    assert model.nlight > 0 and int(np.sum(model.light_castshadow)) == 0
+    assert model.vis.quality.offsamples == 0
+    flags = env.renderer.scene.flags
+    assert flags[mujoco.mjtRndFlag.mjRND_SHADOW] == 0 and flags[mujoco.mjtRndFlag.mjRND_REFLECTION] == 0
+
+
+def test_no_render_mode(env):
+    e = MetaWorldEnv("reach-v3", render=False)
+    try:
+        obs = e.reset(layout_seed("train", 0))
+        assert obs["images"] == {} and obs["prompt"] == "reach the goal position"
+    finally:
+        e.close()
+
+
+def test_expert_solves_pick_place_on_train_layout():
+    e = MetaWorldEnv("pick-place-v3", render=False)
+    try:
+        res = run_expert_episode(e, e.make_expert(), layout_seed("train", 0), tail=3, keep_frames=False)
+    finally:
+        e.close()
+    assert res.success and res.success_step is not None and res.success_step < 200  # ~53 steps
+    assert res.steps == res.success_step + 3
+
+
+# ---------------------------------------------------------------- layouts
+
+def test_train_and_eval_seeds_disjoint():
+    train, ev = set(layout_seeds("train", 5000)), set(layout_seeds("eval", TRAIN_SEED_BASE))
+    assert not train & ev and min(train) == TRAIN_SEED_BASE and max(ev) == TRAIN_SEED_BASE - 1
+    assert split_of_seed(0) == "eval" and split_of_seed(TRAIN_SEED_BASE) == "train"
+    with pytest.raises(ValueError, match="eval layout index"):
+        layout_seed("eval", TRAIN_SEED_BASE)
+    assert eval_seeds(3, exclude=[1]) == [0, 2, 3]
+
+
+def test_eval_layouts_fresh_and_disjoint_from_train(env):
+    def layouts(seeds):
+        out = []
+        for s in seeds:
+            env.reset(s)
+            out.append(env.layout)
+        return np.stack(out)
+
+    ev = layouts(layout_seeds("eval", 20))
+    tr = layouts(layout_seeds("train", 20))
+    fixed = fixed_layouts("pick-place-v3", seed=0)  # what gym.make("Meta-World/MT1", seed=0) cycles through
+    assert fixed.shape == (50, 6)
+
+    def min_dist(a, b):
+        return float(np.min(np.linalg.norm(a[:, None, :] - b[None, :, :], axis=-1)))
+
+    assert min_dist(ev, fixed) > 1e-4 and min_dist(tr, fixed) > 1e-4 and min_dist(ev, tr) > 1e-4
+    assert len(np.unique(ev.round(6), axis=0)) == 20  # every seed a different layout
+    np.testing.assert_array_equal(layouts([7]), layouts([7]))  # a seed always gives the same layout
+    # Layouts stay inside Meta-World's ranges for pick-place (object x,y; goal x,y,z).
+    assert np.all((ev[:, 0] >= -0.1) & (ev[:, 0] <= 0.1) & (ev[:, 1] >= 0.6) & (ev[:, 1] <= 0.7))
+    assert np.all((ev[:, 5] >= 0.05) & (ev[:, 5] <= 0.3))
+
+
+# ---------------------------------------------------------------- registry, instructions
+
+def test_make_env_and_did_you_mean():
+    assert "metaworld/pick-place-v3" in list_envs() and "aloha/transfer-cube" in list_envs()
+    with pytest.raises(ValueError, match="did you mean 'metaworld/pick-place-v3'"):
+        make_env("metaworld/pick-plce-v3")
+    with pytest.raises(ValueError, match="did you mean 'metaworld/pick-place-v3'"):
+        make_env("pick-place-v3")
+    with pytest.raises(ValueError, match="did you mean 'aloha/transfer-cube'"):
+        make_env("aloha/transfer_cube")
+    with pytest.raises(ValueError, match="unknown name"):
+        make_env("zzz")
+    e = make_env("metaworld/push-v3", size=32)
+    try:
+        assert isinstance(e, MetaWorldEnv) and e.spec.image_size == (32, 32)
+    finally:
+        e.close()
+
+
+def test_instructions():
+    from metaworld import env_dict
+
+    for task in env_dict.MT10_V3:
+        text = instruction_for(task)
+        assert text and "-v3" not in text
+    assert instruction_for("pick-place-v3") == "pick up the puck and place it at the goal"
+
+
+# ---------------------------------------------------------------- record
+
+def test_record_two_episodes_with_stand_in_writer(tmp_path):
+    StandInWriter.instances.clear()
+    out = tmp_path / "ds"
+    summary = record("metaworld/pick-place-v3", 2, out, size=32, seed=0, tail=2, progress=False,
+                     writer_factory=StandInWriter)
+    (w,) = StandInWriter.instances
+    assert w.finalized and w.fps == pytest.approx(80.0) and w.robot_type == "sawyer" and w.use_videos is False
+    assert set(w.features) == {"observation.images.main", "observation.images.wrist", "observation.state", "action"}
+    assert len(w.episodes) == 2
+    doc = json.loads((out / "meta" / "w2vla_layouts.json").read_text())
+    assert doc["seeds"] == [TRAIN_SEED_BASE, TRAIN_SEED_BASE + 1] and doc["failed_seeds"] == []
+    assert doc["env"] == "metaworld/pick-place-v3" and doc["size"] == [32, 32]
+    total = 0
+    for (frames, task), n, step in zip(w.episodes, doc["frames"], doc["success_step"]):
+        assert task == "pick up the puck and place it at the goal"
+        assert n == step + 2
+        for view in ("main", "wrist"):
+            img = frames[f"observation.images.{view}"]
+            assert img.shape == (n, 32, 32, 3) and img.dtype == np.uint8
+        assert frames["observation.state"].shape == (n, 4) and frames["observation.state"].dtype == np.float32
+        assert frames["action"].shape == (n, 4) and frames["action"].dtype == np.float32
+        assert np.all(np.abs(frames["action"]) <= 1.0)
+        total += n
+    assert summary["episodes"] == 2 and summary["successes"] == 2 and summary["attempts"] == 2
+    assert summary["frames"] == total and summary["out"] == str(out) and summary["seconds"] > 0
+    assert load_used_seeds(out) == {TRAIN_SEED_BASE, TRAIN_SEED_BASE + 1}
+    assert not load_used_seeds(out) & set(eval_seeds(100))
+
+
+def test_record_refuses_non_empty_out(tmp_path):
+    (tmp_path / "x").write_text("keep me")
+    with pytest.raises(FileExistsError, match="not empty"):
+        record("metaworld/pick-place-v3", 1, tmp_path, size=32, progress=False, writer_factory=StandInWriter)
+    assert (tmp_path / "x").read_text() == "keep me"
+
+
+def test_cli_record_prints_json_last(tmp_path, monkeypatch, capsys):
+    import w2vla_sim.record as rec
+    from w2vla_sim.cli import main
+
+    monkeypatch.setattr(rec, "default_writer_factory", lambda: StandInWriter)
+    out = tmp_path / "cli-ds"
+    rc = main(["record", "--env", "metaworld/pick-place-v3", "--episodes", "1", "--out", str(out),
+               "--size", "32", "--no-progress"])
+    assert rc == 0
+    last = capsys.readouterr().out.strip().splitlines()[-1]
+    summary = json.loads(last)
+    assert {"episodes", "successes", "frames", "seconds", "out"} <= set(summary) and summary["episodes"] == 1
+    assert main(["record", "--env", "metaworld/nope-v3", "--episodes", "1", "--out", str(tmp_path / "z")]) == 2
+
+
+def test_record_through_real_lerobot_writer(tmp_path):
+    """Integration with w2vla_core's LeRobot v3 writer, where it exists."""
+    pytest.importorskip("pyarrow")
+    lw = pytest.importorskip("w2vla_core.data.lerobot_writer")
+    out = tmp_path / "real"
+    summary = record("metaworld/pick-place-v3", 1, out, size=32, tail=1, progress=False,
+                     writer_factory=lw.LeRobotWriter)
+    info = json.loads((out / "meta" / "info.json").read_text())
+    assert info["fps"] == 80 and info["robot_type"] == "sawyer"
+    assert info["features"]["observation.images.wrist"]["shape"] == [32, 32, 3]
+    assert summary["frames"] == info["total_frames"] and (out / "meta" / "w2vla_layouts.json").exists()

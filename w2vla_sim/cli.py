@@ -1,0 +1,78 @@
+"""``w2vla-sim``: simulator tools. Subcommands ``record`` (expert demonstrations -> LeRobot dataset) and ``list``.
+
+    MUJOCO_GL=egl w2vla-sim record --env metaworld/pick-place-v3 --episodes 50 --out data/mw-pick-place \
+        --size 128 --seed 0 --workers 2
+    w2vla-sim list
+
+``record`` shows a progress bar per episode on stderr and prints one JSON object as its last stdout line::
+
+    {"episodes": 50, "successes": 50, "attempts": 50, "success_rate": 1.0, "frames": 2900, "seconds": 48.1, ...}
+
+It exits 1 if fewer than ``--episodes`` successful episodes could be recorded within ``--max-attempts``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import sys
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+def _parser() -> argparse.ArgumentParser:
+    from w2vla_sim.envs import DEFAULT_ENV
+    from w2vla_sim.record import DEFAULT_SIZE, DEFAULT_TAIL
+
+    p = argparse.ArgumentParser(prog="w2vla-sim", description="W2-VLA simulator tools (Meta-World, gym-aloha).")
+    p.add_argument("--log-level", default="WARNING", help="logging level (DEBUG, INFO, WARNING, ...)")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    r = sub.add_parser("record", help="record scripted-expert demonstrations on train layouts as a LeRobot dataset")
+    r.add_argument("--env", default=DEFAULT_ENV, help=f"registry name (default {DEFAULT_ENV}; see `w2vla-sim list`)")
+    r.add_argument("--episodes", type=int, required=True, help="successful episodes to write")
+    r.add_argument("--out", required=True, help="dataset root folder (must not exist or be empty)")
+    r.add_argument("--size", type=int, default=DEFAULT_SIZE, help=f"square image side in px (default {DEFAULT_SIZE})")
+    r.add_argument("--seed", type=int, default=0,
+                   help="first train layout index: layout seeds are 1000 + SEED + i (default 0)")
+    r.add_argument("--workers", type=int, default=1, help="parallel processes (default 1)")
+    r.add_argument("--tail", type=int, default=DEFAULT_TAIL,
+                   help=f"steps kept after the first success (default {DEFAULT_TAIL})")
+    r.add_argument("--max-attempts", type=int, default=None,
+                   help="layouts to try at most (default 2 * episodes + 10)")
+    r.add_argument("--overwrite", action="store_true", help="delete a non-empty --out first")
+    r.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+    sub.add_parser("list", help="list registered environment names")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    logging.basicConfig(level=getattr(logging, str(args.log_level).upper(), logging.WARNING),
+                        format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    if args.command == "list":
+        from w2vla_sim.envs import list_envs
+
+        for name in list_envs():
+            print(name)
+        return 0
+    if args.command == "record":
+        from w2vla_sim.record import record
+
+        try:
+            summary = record(args.env, args.episodes, args.out, size=args.size, seed=args.seed,
+                             workers=args.workers, tail=args.tail, max_attempts=args.max_attempts,
+                             overwrite=args.overwrite, progress=not args.no_progress)
+        except (ValueError, FileExistsError, RuntimeError) as e:
+            print(f"w2vla-sim record: error: {e}", file=sys.stderr)
+            return 2
+        print(json.dumps(summary))
+        return 0 if summary["episodes"] >= args.episodes else 1
+    raise AssertionError(args.command)  # pragma: no cover - argparse enforces the choices
+
+
+if __name__ == "__main__":
+    sys.exit(main())

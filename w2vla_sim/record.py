@@ -1,0 +1,243 @@
+"""Record scripted-expert demonstrations on TRAIN layouts into a LeRobot v3 dataset.
+
+    MUJOCO_GL=egl w2vla-sim record --env metaworld/pick-place-v3 --episodes 50 --out data/mw-pick-place --size 128
+
+(or ``python -m w2vla_sim.cli record ...``). Per episode the env is reset to the next train layout seed
+(1000 + ``--seed`` + i, :mod:`w2vla_sim.layouts`), the task's expert runs until ``info["success"]`` and then
+``tail`` (default 5) more steps, and the episode is kept only if it succeeded within the step limit; layouts
+where the expert failed are skipped (and listed) until ``--episodes`` successful ones are written or
+``max_attempts`` layouts have been tried. Frame ``t`` holds the observation *before* action ``t``.
+
+The dataset is written through ``w2vla_core.data.lerobot_writer.LeRobotWriter`` (images stored as images,
+``use_videos=False``) with features ``observation.images.<view>`` (uint8 HxWx3 per view of the env),
+``observation.state`` and ``action`` (float32), at the env's control rate (Meta-World 80 Hz, ALOHA 50 Hz),
+one task string per episode (the env's language instruction). The layout seeds used go to
+``DIR/meta/w2vla_layouts.json`` so evaluation can exclude them.
+
+``workers > 1`` runs episodes in separate processes (spawned, one env each); results are consumed in seed
+order, so the dataset is the same for any worker count. Image size: 128 by default (the tiny preset resizes to
+64 for the VLM and 32 for V-JEPA by exact factors; the 4B preset wants 224, so record at 224 for it).
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing as mp
+import shutil
+import sys
+import time
+from collections.abc import Callable
+from concurrent.futures import Future, ProcessPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from w2vla_sim.base import EnvSpec, Expert, SimEnv
+from w2vla_sim.layouts import layout_seeds, write_layouts
+
+log = logging.getLogger(__name__)
+
+DEFAULT_SIZE = 128
+DEFAULT_TAIL = 5
+WriterFactory = Callable[..., Any]
+
+
+@dataclass
+class EpisodeResult:
+    """One expert rollout: its layout, outcome and (when kept) its frames in writer layout."""
+
+    seed: int
+    success: bool
+    steps: int  # env steps taken (= frames recorded)
+    success_step: int | None  # 1-based step at which info["success"] first held
+    seconds: float
+    frames: dict[str, np.ndarray] | None = field(default=None, repr=False)
+
+
+def run_expert_episode(env: SimEnv, expert: Expert, seed: int, tail: int = DEFAULT_TAIL,
+                       keep_frames: bool = True) -> EpisodeResult:
+    """Roll the expert out on layout ``seed``; stop ``tail`` steps after the first success or at the limit."""
+    t0 = time.perf_counter()
+    spec = env.spec
+    obs = env.reset(seed)
+    expert.reset()
+    images: dict[str, list[np.ndarray]] = {v: [] for v in spec.views}
+    states: list[np.ndarray] = []
+    actions: list[np.ndarray] = []
+    success_step: int | None = None
+    for t in range(spec.max_episode_steps):
+        action = np.asarray(expert.act(), dtype=np.float32)
+        if keep_frames:
+            for v in spec.views:
+                images[v].append(obs["images"][v])
+            states.append(np.asarray(obs["state"], dtype=np.float32))
+            actions.append(action)
+        obs, _, _, truncated, info = env.step(action)
+        if info["success"] and success_step is None:
+            success_step = t + 1
+        if success_step is not None and t + 1 - success_step >= tail:
+            break
+        if truncated:
+            break
+    steps = env.steps
+    frames = None
+    if keep_frames and success_step is not None:
+        frames = {f"observation.images.{v}": np.stack(images[v]).astype(np.uint8, copy=False) for v in spec.views}
+        frames["observation.state"] = np.stack(states).astype(np.float32)
+        frames["action"] = np.stack(actions).astype(np.float32)
+    return EpisodeResult(seed=seed, success=success_step is not None, steps=steps, success_step=success_step,
+                         seconds=time.perf_counter() - t0, frames=frames)
+
+
+def default_writer_factory() -> WriterFactory:
+    """``w2vla_core.data.lerobot_writer.LeRobotWriter`` (imported on first use)."""
+    try:
+        from w2vla_core.data.lerobot_writer import LeRobotWriter
+    except ImportError as e:  # pragma: no cover - depends on the other module being present
+        raise RuntimeError("record: w2vla_core.data.lerobot_writer.LeRobotWriter is not importable "
+                           f"({e}); it writes the LeRobot v3 dataset") from e
+    return LeRobotWriter
+
+
+# ---- worker processes (spawned): one env + expert each
+_WORKER: dict[str, Any] = {}
+
+
+def _worker_init(env_name: str, env_kwargs: dict[str, Any]) -> None:
+    from w2vla_sim.envs import make_env
+
+    logging.basicConfig(level=logging.WARNING)
+    env = make_env(env_name, **env_kwargs)
+    _WORKER["env"] = env
+    _WORKER["expert"] = env.make_expert()
+
+
+def _worker_run(seed: int, tail: int) -> EpisodeResult:
+    return run_expert_episode(_WORKER["env"], _WORKER["expert"], seed, tail=tail)
+
+
+def _check_out(out: Path, overwrite: bool) -> None:
+    if out.exists() and (not out.is_dir() or any(out.iterdir())) and not overwrite:
+        raise FileExistsError(f"record: output {out} exists and is not empty (pass overwrite=True / --overwrite)")
+
+
+def _prepare_out(out: Path, overwrite: bool) -> None:
+    _check_out(out, overwrite)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        if out.is_dir():
+            shutil.rmtree(out)
+        else:
+            out.unlink()
+    if out.exists():  # an empty folder: let the writer create it
+        out.rmdir()
+    out.parent.mkdir(parents=True, exist_ok=True)
+
+
+def record(env_name: str, episodes: int, out: str | Path, *, size: int = DEFAULT_SIZE, seed: int = 0,
+           workers: int = 1, tail: int = DEFAULT_TAIL, max_attempts: int | None = None, overwrite: bool = False,
+           progress: bool = True, writer_factory: WriterFactory | None = None,
+           env_kwargs: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Record ``episodes`` successful expert episodes of ``env_name`` into ``out``; returns the summary dict.
+
+    The summary has ``episodes`` (written), ``successes`` (successful attempts, = episodes), ``attempts``,
+    ``success_rate``, ``frames``, ``seconds`` (wall, start-up and writing included), ``seconds_per_episode``
+    (wall / attempts), ``rollout_seconds_per_episode`` (mean env + expert + render time), ``out``, ``env``,
+    ``size``, ``fps`` and ``failed_seeds``.
+    """
+    from tqdm import tqdm
+
+    from w2vla_sim.envs import make_env
+
+    if episodes < 1:
+        raise ValueError(f"episodes: expected >= 1, got {episodes}")
+    if workers < 1:
+        raise ValueError(f"workers: expected >= 1, got {workers}")
+    if tail < 0:
+        raise ValueError(f"tail: expected >= 0, got {tail}")
+    if seed < 0:
+        raise ValueError(f"seed: expected >= 0 (a train layout index), got {seed}")
+    max_attempts = max_attempts if max_attempts is not None else 2 * episodes + 10
+    if max_attempts < episodes:
+        raise ValueError(f"max_attempts: expected >= episodes = {episodes}, got {max_attempts}")
+    out = Path(out)
+    kwargs = dict(env_kwargs or {}, size=size)
+    t_start = time.perf_counter()
+    _check_out(out, overwrite)  # before the (slow) env start-up; nothing is deleted until the env is up
+
+    env = make_env(env_name, **kwargs)  # the spec; also the in-process env when workers == 1
+    spec: EnvSpec = env.spec
+    _prepare_out(out, overwrite)
+    factory = writer_factory or default_writer_factory()
+    writer = factory(out, fps=float(spec.fps), features=spec.lerobot_features(), robot_type=spec.robot_type,
+                     use_videos=False)
+    seeds = layout_seeds("train", max_attempts, start=seed)
+    kept: list[EpisodeResult] = []
+    failed: list[int] = []
+    rollout_seconds: list[float] = []
+    attempts = 0
+    frames_total = 0
+    bar = tqdm(total=episodes, desc=f"record {spec.name}", unit="ep", file=sys.stderr, disable=not progress,
+               dynamic_ncols=True)
+
+    def consume(res: EpisodeResult) -> None:
+        nonlocal attempts, frames_total
+        attempts += 1
+        rollout_seconds.append(res.seconds)
+        if res.success and len(kept) < episodes:
+            assert res.frames is not None
+            writer.add_episode(frames=res.frames, task=spec.prompt)
+            frames_total += res.steps
+            res.frames = None
+            kept.append(res)
+            bar.update(1)
+        elif not res.success:
+            failed.append(res.seed)
+            log.info("expert failed on layout seed %d (%d steps); skipped", res.seed, res.steps)
+        bar.set_postfix(attempts=attempts, failed=len(failed), s_per_ep=f"{res.seconds:.2f}")
+
+    try:
+        if workers == 1:
+            expert = env.make_expert()
+            for s in seeds:
+                if len(kept) >= episodes:
+                    break
+                consume(run_expert_episode(env, expert, s, tail=tail))
+        else:
+            env.close()
+            ctx = mp.get_context("spawn")
+            with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init,
+                                     initargs=(env_name, kwargs)) as pool:
+                pending: dict[int, Future[EpisodeResult]] = {}
+                nxt = 0  # index into seeds of the next result to consume, in order
+                submitted = 0
+                while nxt < len(seeds) and len(kept) < episodes:
+                    # keep a window of about two episodes per worker in flight, never more than still needed
+                    need = episodes - len(kept)
+                    while submitted < len(seeds) and submitted - nxt < min(2 * workers, max(need, workers)):
+                        pending[submitted] = pool.submit(_worker_run, seeds[submitted], tail)
+                        submitted += 1
+                    consume(pending.pop(nxt).result())
+                    nxt += 1
+                for f in pending.values():
+                    f.cancel()
+        writer.finalize()
+    finally:
+        bar.close()
+        if workers == 1:
+            env.close()
+
+    seconds = time.perf_counter() - t_start
+    write_layouts(out, spec.name, [r.seed for r in kept], failed, extra={
+        "size": list(spec.image_size), "fps": spec.fps, "prompt": spec.prompt, "tail": tail,
+        "train_index_start": seed, "frames": [r.steps for r in kept],
+        "success_step": [r.success_step for r in kept]})
+    if len(kept) < episodes:
+        log.warning("record: only %d/%d successful episodes after %d attempts", len(kept), episodes, attempts)
+    return {"episodes": len(kept), "successes": len(kept), "attempts": attempts,
+            "success_rate": round(len(kept) / max(attempts, 1), 4), "frames": frames_total,
+            "seconds": round(seconds, 2), "seconds_per_episode": round(seconds / max(attempts, 1), 3),
+            "rollout_seconds_per_episode": round(float(np.mean(rollout_seconds)) if rollout_seconds else 0.0, 3),
+            "out": str(out), "env": spec.name, "size": list(spec.image_size), "fps": spec.fps,
+            "failed_seeds": failed}
