@@ -1,0 +1,151 @@
+"""LeRobot v3 writer -> reader round trips (image and video mode), layout and field names, clear errors."""
+
+from __future__ import annotations
+
+import json
+import pickle
+
+import numpy as np
+import pytest
+
+pa = pytest.importorskip("pyarrow")
+pq = pytest.importorskip("pyarrow.parquet")
+
+from w2vla_core.data.lerobot import LeRobotReader
+from w2vla_core.data.lerobot_writer import LeRobotWriter, demo_features, write_demo_dataset
+
+STATS = {"min", "max", "mean", "std", "count", "q01", "q10", "q50", "q90", "q99"}
+
+
+@pytest.fixture(scope="module")
+def image_ds(tmp_path_factory):
+    return write_demo_dataset(tmp_path_factory.mktemp("lr") / "img", episodes=3, length=[12, 9, 14])
+
+
+def test_layout_and_field_names(image_ds):
+    root = image_ds
+    for rel in ("meta/info.json", "meta/stats.json", "meta/tasks.parquet", "meta/episodes/chunk-000/file-000.parquet",
+                "data/chunk-000/file-000.parquet"):
+        assert (root / rel).is_file(), rel
+    info = json.loads((root / "meta/info.json").read_text())
+    assert info["codebase_version"] == "v3.0"
+    assert (info["total_episodes"], info["total_frames"], info["total_tasks"]) == (3, 35, 2)
+    assert info["fps"] == 10 and info["splits"] == {"train": "0:3"} and info["video_path"] is None
+    assert info["data_path"] == "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+    assert {"timestamp", "frame_index", "episode_index", "index", "task_index"} <= set(info["features"])
+    assert info["features"]["observation.images.main"]["dtype"] == "image"
+    assert info["features"]["observation.images.main"]["names"] == ["height", "width", "channels"]
+
+    data = pq.read_table(str(root / "data/chunk-000/file-000.parquet"))
+    assert data.schema.field("observation.images.main").type == pa.struct([("bytes", pa.binary()),
+                                                                          ("path", pa.string())])
+    assert data.column("index").to_pylist() == list(range(35))
+    eps = pq.read_table(str(root / "meta/episodes/chunk-000/file-000.parquet")).to_pydict()
+    assert eps["dataset_from_index"] == [0, 12, 21] and eps["dataset_to_index"] == [12, 21, 35]
+    assert eps["length"] == [12, 9, 14] and eps["tasks"][1] == ["push the blue button"]
+    assert {"data/chunk_index", "data/file_index", "meta/episodes/chunk_index", "stats/action/q99"} <= set(eps)
+    tasks = pq.read_table(str(root / "meta/tasks.parquet"))
+    assert tasks.column("task").to_pylist() == ["pick up the red cube", "push the blue button"]
+    assert json.loads(tasks.schema.metadata[b"pandas"])["index_columns"] == ["task"]  # pandas reads it indexed
+
+
+def test_stats_match_numpy(image_ds):
+    stats = json.loads((image_ds / "meta/stats.json").read_text())
+    r = LeRobotReader(image_ds)
+    for key in ("action", "observation.state"):
+        assert set(stats[key]) == STATS
+        x = r.column(key).astype(np.float64)
+        np.testing.assert_allclose(stats[key]["min"], x.min(0))
+        np.testing.assert_allclose(stats[key]["max"], x.max(0))
+        np.testing.assert_allclose(stats[key]["mean"], x.mean(0), atol=1e-6)
+        np.testing.assert_allclose(stats[key]["std"], x.std(0), atol=1e-6)
+        assert stats[key]["count"] == [35]
+    img = stats["observation.images.main"]
+    assert np.asarray(img["mean"]).shape == (3, 1, 1) and 0 <= np.min(img["min"]) <= np.max(img["max"]) <= 1
+
+
+def test_reader_round_trip(image_ds):
+    r = LeRobotReader(image_ds)
+    assert r.num_episodes == 3 and r.num_frames == 35 and r.fps == 10
+    assert r.camera_keys == ["observation.images.main", "observation.images.wrist"] and r.video_keys == []
+    e = r.episode(1)
+    assert (e.start, e.stop, e.last, e.length, e.tasks) == (12, 21, 20, 9, ("push the blue button",))
+    assert r.tasks == {0: "pick up the red cube", 1: "push the blue button"}
+    imgs = r.frames("observation.images.main", [12, 20, 0])  # (3, H, W, 3), lossless PNG
+    assert imgs.shape == (3, 32, 32, 3) and imgs.dtype == np.uint8
+    assert imgs[:, 0, 0, 0].tolist() == [(8 * 0 + 40) % 256, (8 * 8 + 40) % 256, 0]
+    assert (imgs[:, :, :, 1] == np.array([40, 40, 0])[:, None, None]).all()
+    row = r.row(13)
+    assert row["frame_index"] == 1 and row["episode_index"] == 1 and row["task"] == "push the blue button"
+    np.testing.assert_allclose(row["action"], np.sin(np.pi * 1 / 9 + np.arange(4)) + 0.1, rtol=1e-6)
+    assert r.column("timestamp")[13] == pytest.approx(0.1)
+    r2 = pickle.loads(pickle.dumps(r))  # DataLoader workers: no tables, caches or containers travel
+    assert r2._table is None and (r2.frames("observation.images.wrist", [5]) == r.frames("observation.images.wrist",
+                                                                                          [5])).all()
+
+
+def test_data_files_roll_over(tmp_path):
+    root = write_demo_dataset(tmp_path / "ds", episodes=3, length=6)
+    r1 = LeRobotReader(root)
+    small = tmp_path / "small"
+    w = LeRobotWriter(small, fps=10, features=demo_features(cameras=("main", "wrist")), data_files_size_in_mb=1e-4)
+    for e in r1.episodes:
+        rows = list(range(e.start, e.stop))
+        w.add_episode({k: r1.frames(k, rows) for k in r1.camera_keys}
+                      | {k: r1.column(k)[e.start:e.stop] for k in ("observation.state", "action")}, e.tasks[0])
+    w.finalize()
+    assert len(list((small / "data").glob("chunk-*/file-*.parquet"))) == 3
+    r2 = LeRobotReader(small)
+    assert [(e.start, e.stop) for e in r2.episodes] == [(e.start, e.stop) for e in r1.episodes]
+    np.testing.assert_array_equal(r2.frames("observation.images.main", range(18)),
+                                  r1.frames("observation.images.main", range(18)))
+    np.testing.assert_array_equal(r2.column("action"), r1.column("action"))
+
+
+def test_video_mode_round_trip(tmp_path):
+    pytest.importorskip("av")
+    root = write_demo_dataset(tmp_path / "vid", episodes=2, length=[10, 13], use_videos=True)
+    info = json.loads((root / "meta/info.json").read_text())
+    feat = info["features"]["observation.images.wrist"]
+    assert feat["dtype"] == "video" and feat["info"]["video.codec"] == "av1" and feat["info"]["video.fps"] == 10
+    mp4 = root / "videos/observation.images.wrist/chunk-000/file-000.mp4"
+    assert mp4.is_file()  # both episodes concatenated in one file
+    r = LeRobotReader(root, video_cache_frames=64)
+    e1 = r.episode(1)
+    assert e1.videos["observation.images.wrist"] == (0, 0, pytest.approx(1.0), pytest.approx(2.3))
+    # Sequential clip reads (as the dataset makes them) decode every frame about once.
+    for t in range(r.num_frames):
+        clip = r.frames("observation.images.wrist", [max(t - 3, 0), max(t - 2, 0), max(t - 1, 0), t])
+        expect = (8 * (t - (0 if t < 10 else 10)) + 40 * (t >= 10)) % 256
+        assert abs(int(clip[-1, :, :, 0].mean()) - expect) <= 3, t
+    assert r._video is not None and r._video.decoded <= r.num_frames + 16
+    # A random frame far away still decodes right (seek).
+    far = r.frames("observation.images.main", [3])[0]
+    assert abs(int(far[:, :, 0].mean()) - 24) <= 3
+
+
+def test_clear_errors(tmp_path, image_ds):
+    with pytest.raises(FileNotFoundError, match="meta/info.json"):
+        LeRobotReader(tmp_path / "nothing")
+    with pytest.raises(FileExistsError, match="already holds a LeRobot dataset"):
+        LeRobotWriter(image_ds, fps=10, features=demo_features())
+    w = LeRobotWriter(tmp_path / "new", fps=10, features=demo_features())
+    good = {"observation.images.main": np.zeros((3, 32, 32, 3), np.uint8),
+            "observation.state": np.zeros((3, 4), np.float32), "action": np.zeros((3, 4), np.float32)}
+    with pytest.raises(ValueError, match="missing \\['action'\\]"):
+        w.add_episode({k: v for k, v in good.items() if k != "action"}, "task")
+    with pytest.raises(ValueError, match="observation.images.main"):
+        w.add_episode(good | {"observation.images.main": np.zeros((3, 16, 16, 3), np.uint8)}, "task")
+    with pytest.raises(ValueError, match="same number"):
+        w.add_episode(good | {"action": np.zeros((2, 4), np.float32)}, "task")
+    with pytest.raises(ValueError, match="finite"):
+        w.add_episode(good | {"action": np.full((3, 4), np.nan, np.float32)}, "task")
+    with pytest.raises(ValueError, match="at least one episode"):
+        w.finalize()
+    r = LeRobotReader(image_ds)
+    with pytest.raises(KeyError, match="cameras are"):
+        r.frames("observation.images.top", [0])
+    with pytest.raises(KeyError, match="no episode 7"):
+        r.episode(7)
+    with pytest.raises(IndexError):
+        r.frames("observation.images.main", [35])
