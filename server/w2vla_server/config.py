@@ -1,0 +1,145 @@
+"""The policy server's configuration: one frozen dataclass, one comment per field.
+
+    >>> from w2vla_server.config import ServerConfig
+    >>> cfg = ServerConfig(grpc_port=0, http_port=None, max_batch=4)
+    >>> cfg.host, cfg.enabled_transports()
+    ('127.0.0.1', ('grpc',))
+
+`w2vla-serve` (w2vla_server/cli.py) builds it from its flags; tests build it directly (w2vla_server/testing.py).
+Overrides go through `dataclasses.replace`; `__post_init__` raises `ValueError` naming the field and the value and
+never rewrites input. Port convention for every transport: an int >= 1 is that port, 0 asks the OS for a free one
+(the real port is logged and exposed by the running transport), None switches the transport off.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+RTC_SCHEDULES = ("exp", "linear", "ones", "zeros")
+
+
+def _check(cond: bool, name: str, value: Any, expected: str) -> None:
+    if not cond:
+        raise ValueError(f"{name}: expected {expected}, got {value!r}")
+
+
+def _port(name: str, value: int | None) -> None:
+    _check(value is None or (isinstance(value, int) and not isinstance(value, bool) and 0 <= value <= 65535),
+           name, value, "None (off), 0 (free port) or a port in [1, 65535]")
+
+
+@dataclass(frozen=True)
+class ServerConfig:
+    """Everything `w2vla-serve` can be told; the model itself comes from the checkpoint."""
+
+    # Address every transport binds to (loopback unless told otherwise: the server has no TLS).
+    host: str = "127.0.0.1"
+    # gRPC port: 0 = a free port, None = gRPC off.
+    grpc_port: int | None = 50051
+    # HTTP (FastAPI) port: 0 = a free port, None = HTTP off (`--no-http`).
+    http_port: int | None = 8000
+    # openpi-compatible websocket port: 0 = a free port, None = off (the default).
+    openpi_port: int | None = None
+    # StarVLA websocket dialect port: 0 = a free port, None = off (the default).
+    starvla_port: int | None = None
+    # Serve Zenoh queryables.
+    zenoh: bool = False
+    # Zenoh listen endpoints, e.g. ("tcp/127.0.0.1:7447",); empty = tcp/<host>:7447 (tests pass port 0).
+    zenoh_listen: tuple[str, ...] = ()
+    # Zenoh connect endpoints (a router or peers); empty = none.
+    zenoh_connect: tuple[str, ...] = ()
+    # Key-expression prefix of the Zenoh queryables (`<prefix>/act`, `<prefix>/metadata`, `<prefix>/sessions/...`).
+    zenoh_prefix: str = "w2vla"
+    # openpi observation key -> our view name / "state" / "instruction" / "" (ignored), as (key, target) pairs;
+    # empty = the openpi transport's built-in LIBERO/ALOHA table.
+    openpi_view_map: tuple[tuple[str, str], ...] = ()
+    # Torch device of the model ("cpu", "cuda", "cuda:1").
+    device: str = "cpu"
+    # Most requests one forward pass takes (across sessions).
+    max_batch: int = 8
+    # Longest a queued request waits for batch-mates, ms (skipped when every recently active session is in).
+    max_wait_ms: float = 2.0
+    # Requests waiting for the worker at most; one more gets RESOURCE_EXHAUSTED.
+    max_queue: int = 64
+    # Default deadline of one act() call, seconds (a transport's own deadline wins when shorter).
+    request_timeout_s: float = 30.0
+    # Sessions idle longer than this are evicted, seconds.
+    session_ttl_s: float = 300.0
+    # Most live sessions; one more create gets RESOURCE_EXHAUSTED.
+    max_sessions: int = 64
+    # An act for an unknown (e.g. evicted) session id creates it afresh (reply flags session_recreated)
+    # instead of failing with NOT_FOUND.
+    recreate_sessions: bool = False
+    # Bearer token every transport requires (`authorization: Bearer <token>`); None = no auth.
+    token: str | None = None
+    # Euler steps of the flow-matching head; None = the checkpoint's `action_head.num_inference_steps`.
+    num_steps: int | None = None
+    # Base seed: when set, each request's noise is derived from (seed, session id, step), so replies are
+    # reproducible (tests); None = fresh noise per request.
+    seed: int | None = None
+    # Run warm-up forwards before reporting ready.
+    warmup: bool = True
+    # Largest accepted request message, bytes; larger ones get INVALID_ARGUMENT naming the size. gRPC's own hard
+    # limit is set to twice this (beyond it grpc core answers RESOURCE_EXHAUSTED itself).
+    max_message_bytes: int = 32 * 1024 * 1024
+    # Longest accepted instruction, UTF-8 bytes.
+    max_instruction_bytes: int = 2048
+    # Largest accepted image side, pixels (frames are resized to the model's sizes on the server).
+    max_image_side: int = 4096
+    # RTC: default clip on the guidance weight (beta) when a request leaves max_guidance at 0.
+    rtc_max_guidance: float = 5.0
+    # RTC: soft-mask schedule over the overlap ("exp", "linear", "ones", "zeros" = hard mask).
+    rtc_schedule: str = "exp"
+    # gRPC worker threads; also the cap on concurrent RPCs (each open Stream holds one).
+    grpc_max_workers: int = 32
+    # On shutdown, how long in-flight requests may take to finish, seconds.
+    drain_timeout_s: float = 10.0
+    # Model id reported in Metadata; empty = derived from the checkpoint directory or preset.
+    model_id: str = ""
+
+    def __post_init__(self) -> None:
+        _check(isinstance(self.host, str) and bool(self.host), "host", self.host, "a non-empty host name or address")
+        for name in ("grpc_port", "http_port", "openpi_port", "starvla_port"):
+            _port(name, getattr(self, name))
+        _check(isinstance(self.zenoh_listen, tuple), "zenoh_listen", self.zenoh_listen, "a tuple of endpoints")
+        _check(isinstance(self.zenoh_connect, tuple), "zenoh_connect", self.zenoh_connect, "a tuple of endpoints")
+        _check(bool(self.zenoh_prefix) and not self.zenoh_prefix.endswith("/"), "zenoh_prefix", self.zenoh_prefix,
+               "a non-empty key expression without a trailing '/'")
+        _check(isinstance(self.openpi_view_map, tuple) and all(len(p) == 2 for p in self.openpi_view_map),
+               "openpi_view_map", self.openpi_view_map, "a tuple of (openpi key, view) pairs")
+        _check(self.max_batch >= 1, "max_batch", self.max_batch, ">= 1")
+        _check(math.isfinite(self.max_wait_ms) and self.max_wait_ms >= 0, "max_wait_ms", self.max_wait_ms, ">= 0")
+        _check(self.max_queue >= 1, "max_queue", self.max_queue, ">= 1")
+        _check(math.isfinite(self.request_timeout_s) and self.request_timeout_s > 0, "request_timeout_s",
+               self.request_timeout_s, "> 0")
+        _check(self.session_ttl_s > 0, "session_ttl_s", self.session_ttl_s, "> 0")
+        _check(self.max_sessions >= 1, "max_sessions", self.max_sessions, ">= 1")
+        _check(self.token is None or (isinstance(self.token, str) and self.token != ""), "token", "<hidden>",
+               "None or a non-empty string")
+        _check(self.num_steps is None or (isinstance(self.num_steps, int) and self.num_steps >= 1), "num_steps",
+               self.num_steps, "None or an int >= 1")
+        _check(self.max_message_bytes >= 1024, "max_message_bytes", self.max_message_bytes, ">= 1024")
+        _check(self.max_instruction_bytes >= 1, "max_instruction_bytes", self.max_instruction_bytes, ">= 1")
+        _check(self.max_image_side >= 1, "max_image_side", self.max_image_side, ">= 1")
+        _check(math.isfinite(self.rtc_max_guidance) and self.rtc_max_guidance >= 0, "rtc_max_guidance",
+               self.rtc_max_guidance, ">= 0")
+        _check(self.rtc_schedule in RTC_SCHEDULES, "rtc_schedule", self.rtc_schedule, f"one of {RTC_SCHEDULES}")
+        _check(self.grpc_max_workers >= 2, "grpc_max_workers", self.grpc_max_workers, ">= 2")
+        _check(self.drain_timeout_s >= 0, "drain_timeout_s", self.drain_timeout_s, ">= 0")
+
+    def enabled_transports(self) -> tuple[str, ...]:
+        """Names of the transports this config switches on, in start order."""
+        out = []
+        if self.grpc_port is not None:
+            out.append("grpc")
+        if self.http_port is not None:
+            out.append("http")
+        if self.zenoh:
+            out.append("zenoh")
+        if self.openpi_port is not None:
+            out.append("openpi")
+        if self.starvla_port is not None:
+            out.append("starvla")
+        return tuple(out)

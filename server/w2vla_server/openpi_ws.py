@@ -1,0 +1,553 @@
+"""openpi websocket transport: byte-compatible with openpi's protocol, so the unmodified PyPI `openpi-client`
+(`WebsocketClientPolicy`) drives a W2-VLA server (reference/openpi_rtc.md §1, checklist §1.9).
+
+    w2vla-serve --ckpt DIR --openpi-port 8001          # CLI: serve_openpi(engine, host, port, token, key_map)
+
+    from openpi_client.websocket_client_policy import WebsocketClientPolicy
+    policy = WebsocketClientPolicy("127.0.0.1", 8001)          # api_key="<token>" when the server has one
+    policy.get_server_metadata()                                 # {"action_horizon": 16, "action_dim": 7, ...}
+    out = policy.infer({"observation/image": img, "observation/wrist_image": wrist,
+                        "observation/state": state, "prompt": "pick up the cube"})
+    out["actions"]                                               # (H, A) float32
+
+The wire, exactly as openpi: on connect the server sends one binary frame, the msgpack metadata map (here our
+`Metadata` fields plus `session_id` and the key table); then, in lockstep, one binary msgpack-numpy frame per
+observation and one binary frame back with `actions` (H, A) float32, `server_timing` `{"infer_ms",
+"prev_total_ms"}` (from the second reply on) and `policy_timing` `{"infer_ms"}` (the engine's device-synchronized
+total), plus the scalars `start_step` and `request_id`. Arrays use openpi's `msgpack_numpy` encoding:
+`{b"__ndarray__": True, b"data": bytes, b"dtype": dtype.str, b"shape": shape}` with **bytes** keys
+(`b"__npgeneric__"` for numpy scalars). On any error the server sends one **text** frame (the typed error: a
+first line `CODE: message`, then its JSON `{"code", "message", "field", "expected", "got", "request_id", ...}`,
+never a traceback) and closes with 1011, as openpi does; the client raises `RuntimeError` with that text. A
+frame above `max_message_bytes` (default 32 MiB) is refused by the websocket layer with close code 1009.
+
+Plain HTTP on the same port: `GET /healthz` -> 200 `OK` (openpi's probe), `GET /readyz` -> 200 / 503,
+`GET /metrics` -> Prometheus text. With a token, the upgrade (and /metrics) need `Authorization: Bearer <token>`
+or openpi's `Authorization: Api-Key <token>`; otherwise the handshake is refused with HTTP 401 and the typed
+error as JSON. One engine session per connection, created during the handshake (HTTP 429 when there are too
+many) and closed when the socket closes; each `infer` is the session's next step. openpi's `reset()` sends
+nothing, so a new episode is a new connection (or just keep going: the wrist history then spans episodes).
+
+Observation keys: nested dicts are flattened with "/" (`{"images": {"cam_high": x}}` -> `images/cam_high`) and
+each flat key is looked up in `key_map` (DEFAULT_KEY_MAP below: LIBERO, ALOHA, DROID); a target is a view name of
+the model, `"state"` (several state keys are concatenated in table order), `"instruction"`, or None (accepted and
+dropped, as openpi drops `cam_low`). Unknown keys are refused by name. Images may be HWC or CHW, uint8 or float in
+[0, 1] (converted as openpi's `convert_to_uint8`). Inference is awaited through `engine.act_async` on this
+transport's own event loop thread, so pings and /healthz keep answering during long calls (unlike openpi §1.8).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import http
+import json
+import logging
+import re
+import threading
+import time
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import numpy as np
+from w2vla_client import codec, errors
+from w2vla_client.types import Observation
+
+from .auth import as_typed_error, check_token, error_dict
+
+try:
+    import msgpack
+    from websockets.asyncio.server import serve as _ws_serve
+    from websockets.exceptions import ConnectionClosed
+    from websockets.frames import CloseCode
+except ImportError as _e:  # pragma: no cover - depends on the install
+    raise ImportError("the websocket transports need websockets and msgpack: pip install websockets msgpack") from _e
+
+log = logging.getLogger("w2vla_server.openpi")
+
+DEFAULT_MAX_MESSAGE_BYTES = 32 * 1024 * 1024  # as ServerConfig.max_message_bytes
+
+# openpi observation key (flattened with "/") -> our target: a view name, "state", "instruction", or None (drop).
+DEFAULT_KEY_MAP: dict[str, str | None] = {
+    # LIBERO (openpi examples/libero/main.py): HWC uint8 224x224, state (8,)
+    "observation/image": "main",
+    "observation/wrist_image": "wrist",
+    "observation/state": "state",
+    "prompt": "instruction",
+    # ALOHA (examples/aloha_real, aloha_sim): {"images": {cam: CHW uint8}}, "state" (14,)
+    "images/cam_high": "main",
+    "images/cam_left_wrist": "wrist",
+    "images/cam_right_wrist": None,  # map it to a second wrist view when the checkpoint has one
+    "images/cam_low": None,  # openpi's pi0 ignores it too
+    "state": "state",
+    # DROID (examples/droid/main.py): state = joint_position (7) ++ gripper_position (1)
+    "observation/exterior_image_1_left": "main",
+    "observation/wrist_image_left": "wrist",
+    "observation/joint_position": "state",
+    "observation/gripper_position": "state",
+}
+_RESERVED = ("state", "instruction")
+_VIEW_FIELD = re.compile(r"^images\['(.+)'\]")
+_NUMERIC_KINDS = "biuf"
+
+
+# ----------------------------------------------------------------------------------------------- msgpack-numpy
+class BadArray:
+    """An `__ndarray__` map that does not describe a valid numeric array (reported with its key later)."""
+
+    def __init__(self, reason: str) -> None:
+        self.reason = reason
+
+
+def pack_array(obj: Any) -> Any:
+    """msgpack `default` hook with openpi's encoding (bytes keys); refuses void/object/complex dtypes."""
+    if isinstance(obj, (np.ndarray, np.generic)) and obj.dtype.kind in "VOc":
+        raise ValueError(f"Unsupported dtype: {obj.dtype}")
+    if isinstance(obj, np.ndarray):
+        return {b"__ndarray__": True, b"data": obj.tobytes(), b"dtype": obj.dtype.str, b"shape": obj.shape}
+    if isinstance(obj, np.generic):
+        return {b"__npgeneric__": True, b"data": obj.item(), b"dtype": obj.dtype.str}
+    return obj
+
+
+def unpack_array(obj: dict) -> Any:
+    """msgpack `object_hook`: openpi's array maps -> read-only numpy views, validated (no object dtypes)."""
+    if b"__ndarray__" in obj:
+        try:
+            dt = np.dtype(obj[b"dtype"])
+            shape = tuple(int(s) for s in obj[b"shape"])
+            data = obj[b"data"]
+        except Exception:  # noqa: BLE001 - whatever the peer put there, it is not an array
+            return BadArray("an __ndarray__ map without a valid dtype, shape and data")
+        if dt.kind not in _NUMERIC_KINDS:
+            return BadArray(f"a numeric dtype, got {dt.str!r}")
+        if not isinstance(data, bytes) or any(s < 0 for s in shape):
+            return BadArray(f"raw bytes and a non-negative shape, got shape {shape}")
+        n = int(np.prod(shape, dtype=np.int64)) * dt.itemsize
+        if n != len(data):
+            return BadArray(f"{n} bytes for shape {shape} {dt.str}, got {len(data)}")
+        return np.ndarray(buffer=data, dtype=dt, shape=shape)
+    if b"__npgeneric__" in obj:
+        try:
+            dt = np.dtype(obj[b"dtype"])
+            if dt.kind not in _NUMERIC_KINDS:
+                return BadArray(f"a numeric scalar dtype, got {dt.str!r}")
+            return dt.type(obj[b"data"])
+        except Exception:  # noqa: BLE001 - whatever the peer put there, it is not a scalar
+            return BadArray("an __npgeneric__ map without a valid dtype and data")
+    return obj
+
+
+def packer() -> msgpack.Packer:
+    return msgpack.Packer(default=pack_array)
+
+
+def unpackb(data: bytes) -> Any:
+    """One msgpack-numpy frame -> Python; invalid UTF-8 in a str is kept as surrogate escapes (reported later by
+    the key that holds it), anything else unparseable raises InvalidObservationError."""
+    try:
+        return msgpack.unpackb(data, object_hook=unpack_array, unicode_errors="surrogateescape")
+    except Exception as e:  # noqa: BLE001 - msgpack raises ExtraData, FormatError, StackError, ValueError...
+        raise errors.InvalidObservationError(
+            f"message: expected one msgpack-numpy map (openpi's encoding), got {len(data)} bytes that do not "
+            f"decode ({type(e).__name__}: {e})"[:300], field="message", expected="msgpack-numpy map",
+            got=f"{len(data)} undecodable bytes") from None
+
+
+# ----------------------------------------------------------------------------------------------- conversions
+def _bad(field: str, expected: str, got: str) -> errors.InvalidObservationError:
+    return errors.InvalidObservationError(f"{field}: expected {expected}, got {got}", field=field,
+                                          expected=expected, got=got)
+
+
+def text_of(v: Any, field: str) -> str:
+    """A prompt/lang value -> str; bytes are decoded as UTF-8; invalid UTF-8 is refused naming `field`."""
+    if isinstance(v, bytes):
+        try:
+            return v.decode("utf-8")
+        except UnicodeDecodeError:
+            raise _bad(field, "UTF-8 text", "invalid UTF-8 bytes") from None
+    if isinstance(v, np.ndarray) and v.dtype.kind in "U" and v.size == 1:
+        v = str(v.reshape(()))
+    if isinstance(v, np.str_):
+        v = str(v)
+    if not isinstance(v, str):
+        raise _bad(field, "a string", type(v).__name__)
+    try:
+        v.encode("utf-8")
+    except UnicodeEncodeError:
+        raise _bad(field, "UTF-8 text", "invalid UTF-8 bytes") from None
+    return v
+
+
+def array_of(v: Any, field: str) -> np.ndarray:
+    if isinstance(v, BadArray):
+        raise _bad(field, v.reason.split(", got ")[0], v.reason.split(", got ")[-1])
+    if isinstance(v, np.generic):
+        v = np.asarray(v)
+    if isinstance(v, (list, tuple)):
+        try:
+            v = np.asarray(v)
+        except ValueError:
+            raise _bad(field, "an array", "a ragged list") from None
+    if not isinstance(v, np.ndarray) or v.dtype.kind not in _NUMERIC_KINDS:
+        raise _bad(field, "a numeric numpy array", type(v).__name__ if not isinstance(v, np.ndarray)
+                   else f"dtype {v.dtype}")
+    return v
+
+
+def image_of(v: Any, field: str) -> np.ndarray:
+    """HWC/CHW, uint8 or float in [0, 1] -> HWC; other dtypes pass through for the engine to refuse by name."""
+    a = array_of(v, field)
+    if a.ndim == 3 and a.shape[0] == 3 and a.shape[-1] != 3:
+        a = np.ascontiguousarray(a.transpose(1, 2, 0))
+    if a.dtype.kind == "f":
+        if not np.isfinite(a).all():
+            raise _bad(field, "finite pixel values", "NaN or Inf")
+        if a.size and (a.min() < 0.0 or a.max() > 1.0):
+            raise _bad(field, "uint8, or float in [0, 1]", f"float values in [{a.min():.3g}, {a.max():.3g}]")
+        a = (255.0 * a).astype(np.uint8)
+    return a
+
+
+def state_of(v: Any, field: str) -> np.ndarray:
+    a = array_of(v, field)
+    if a.dtype.kind == "f" and a.dtype != np.float32 or a.dtype.kind in "biu":
+        a = a.astype(np.float32)
+    return a.reshape(-1)
+
+
+def flatten(d: Mapping, prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        if not isinstance(k, str):
+            raise _bad(f"{prefix}{k!r}", "string keys", type(k).__name__)
+        if isinstance(v, Mapping):
+            out.update(flatten(v, f"{prefix}{k}/"))
+        else:
+            out[prefix + k] = v
+    return out
+
+
+class KeyMapper:
+    """openpi observation dicts -> Observations through a key table (see the module docstring)."""
+
+    def __init__(self, key_map: Mapping[str, str | None] | None, views: tuple[str, ...]) -> None:
+        self.key_map = dict(DEFAULT_KEY_MAP if key_map is None else key_map)
+        self.views = views
+        bad = {k: t for k, t in self.key_map.items() if t is not None and t not in _RESERVED and t not in views}
+        if key_map is not None and bad:
+            raise ValueError(f"key_map: targets {bad} are neither views of the model {list(views)} nor "
+                             f"{list(_RESERVED)} nor None")
+        self._order = {k: i for i, k in enumerate(self.key_map)}
+
+    def observation(self, d: Any, session_id: str, step: int) -> tuple[Observation, dict[str, str]]:
+        if not isinstance(d, Mapping):
+            raise _bad("observation", "a msgpack map of openpi observation keys", type(d).__name__)
+        flat = flatten(d)
+        images: dict[str, np.ndarray] = {}
+        origin: dict[str, str] = {}
+        states: list[tuple[int, str, np.ndarray]] = []
+        instruction = ""
+        for k, v in flat.items():
+            if k not in self.key_map:
+                raise _bad(k, f"an openpi key among {sorted(self.key_map)}", "an unknown key")
+            t = self.key_map[k]
+            if t is None:
+                continue
+            if t == "instruction":
+                instruction = text_of(v, k)
+            elif t == "state":
+                states.append((self._order[k], k, state_of(v, k)))
+            else:
+                if t in images:
+                    raise _bad(k, f"one key per view (view {t!r} already came from {origin[t]!r})", "two keys")
+                images[t] = image_of(v, k)
+                origin[t] = k
+        state = None
+        if states:
+            states.sort()
+            state = np.concatenate([s for _, _, s in states]) if len(states) > 1 else states[0][2]
+            origin["state"] = " + ".join(k for _, k, _ in states)
+        return Observation(images=images, instruction=instruction, state=state, session_id=session_id,
+                           step=step, timestamp=time.time()), origin
+
+    def annotate(self, err: errors.W2VLAError, origin: Mapping[str, str]) -> errors.W2VLAError:
+        """Name the openpi key in an engine error about one of our fields (`images['wrist']`, `state`)."""
+        if not isinstance(err, errors.InvalidObservationError):
+            return err
+        m = _VIEW_FIELD.match(err.field or "")
+        target = m.group(1) if m else ("state" if err.field == "state" else None)
+        if target is None:
+            return err
+        if target in origin:
+            err.message = f"{origin[target]} -> {err.message}"
+            err.field = f"{origin[target]} ({err.field})"
+        else:
+            keys = [k for k, t in self.key_map.items() if t == target]
+            err.message = f"{err.message} (send it under one of the openpi keys {keys})"
+        return err
+
+
+# ----------------------------------------------------------------------------------------------- server plumbing
+def _new_loop() -> asyncio.AbstractEventLoop:
+    try:
+        import uvloop
+
+        return uvloop.new_event_loop()
+    except ImportError:
+        return asyncio.new_event_loop()
+
+
+def error_text(err: errors.W2VLAError) -> str:
+    """The text frame of an error: `CODE: message` then the typed error as JSON."""
+    return f"{err.code}: {err}\n{json.dumps(error_dict(err))}"
+
+
+class WsHandle:
+    """A websocket server on its own thread and event loop: `.port`, `.url`, `.stop(timeout_s)` (waits for
+    in-flight requests, then closes every connection with 1001). Built first, then `start(...)`ed, so the
+    connection handlers can hold it (`inflight`, `draining`) before the first client arrives."""
+
+    def __init__(self, name: str, host: str) -> None:
+        self.name, self.host = name, host
+        self.port = 0
+        self.inflight = 0
+        self.draining = False
+        self._server = None
+        self._error: BaseException | None = None
+        self._started = threading.Event()
+        self._loop = _new_loop()
+        self._process_response: Callable | None = None
+        self._thread: threading.Thread | None = None
+
+    def start(self, port: int, handler: Callable, process_request: Callable, max_size: int | None,
+              process_response: Callable | None = None, start_timeout_s: float = 15.0) -> WsHandle:
+        self._process_response = process_response
+        self._thread = threading.Thread(target=self._run, args=(handler, process_request, port, max_size),
+                                        name=f"w2vla-{self.name}", daemon=True)
+        self._thread.start()
+        if not self._started.wait(start_timeout_s) or self._error is not None:
+            raise RuntimeError(f"the {self.name} websocket server on {self.host}:{port} did not start: "
+                               f"{self._error}")
+        return self
+
+    @property
+    def url(self) -> str:
+        h = f"[{self.host}]" if ":" in self.host else self.host
+        return f"ws://{h}:{self.port}"
+
+    def _run(self, handler, process_request, port, max_size) -> None:
+        asyncio.set_event_loop(self._loop)
+        try:
+            async def start():
+                return await _ws_serve(handler, self.host, port, compression=None, max_size=max_size,
+                                       process_request=process_request, process_response=self._process_response,
+                                       ping_interval=20, ping_timeout=20, close_timeout=5, server_header="w2vla")
+
+            self._server = self._loop.run_until_complete(start())
+            self.port = next(iter(self._server.sockets)).getsockname()[1]
+        except BaseException as e:  # noqa: BLE001 - reported to the starting thread
+            self._error = e
+            self._started.set()
+            return
+        self._started.set()
+        try:
+            self._loop.run_forever()
+        finally:
+            self._loop.close()
+
+    async def _shutdown(self, timeout_s: float) -> None:
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + timeout_s
+        self.draining = True
+        self._server.close(close_connections=False)  # stop accepting
+        while self.inflight and loop.time() < deadline:
+            await asyncio.sleep(0.005)
+        tasks = [asyncio.ensure_future(c.close(CloseCode.GOING_AWAY, "server shutting down"))
+                 for c in list(self._server.connections)]
+        if tasks:
+            await asyncio.wait(tasks, timeout=max(0.1, deadline - loop.time()))
+        try:
+            await asyncio.wait_for(self._server.wait_closed(), max(0.1, deadline - loop.time()))
+        except asyncio.TimeoutError:
+            log.warning("%s: connections still open after %.1f s", self.name, timeout_s)
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        if self._thread is None or not self._thread.is_alive():
+            return
+        fut = asyncio.run_coroutine_threadsafe(self._shutdown(timeout_s), self._loop)
+        try:
+            fut.result(timeout_s + 1.0)
+        except Exception:
+            log.warning("%s: shutdown did not finish cleanly", self.name, exc_info=True)
+        self._loop.call_soon_threadsafe(self._loop.stop)
+        self._thread.join(timeout_s)
+
+    def __enter__(self):  # -> WsHandle
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+
+def http_probe(engine, token: str | None, handle: WsHandle, conn, request):
+    """Shared `process_request` part: /healthz, /readyz, /metrics, the token, draining. Returns a Response to
+    answer with, or None to go on with the websocket handshake."""
+    path = request.path.split("?", 1)[0]
+    if path == "/healthz":
+        return conn.respond(http.HTTPStatus.OK, "OK\n")
+    if path == "/readyz":
+        try:
+            engine.check_ready()
+        except Exception as e:  # noqa: BLE001 - not ready (or a bug): the typed error says which
+            err = as_typed_error(e, log, context="readyz")
+            return conn.respond(err.http_status, json.dumps(error_dict(err)) + "\n")
+        return conn.respond(http.HTTPStatus.OK, "READY\n")
+    try:
+        check_token(token, request.headers.get("Authorization"))
+    except errors.AuthError as e:
+        as_typed_error(e, log)
+        r = conn.respond(http.HTTPStatus.UNAUTHORIZED, json.dumps(error_dict(e)) + "\n")
+        r.headers["WWW-Authenticate"] = "Bearer"
+        log.info("%s: refused a connection from %s: %s", handle.name, conn.remote_address, e)
+        return r
+    if path == "/metrics":
+        return conn.respond(http.HTTPStatus.OK, engine.metrics_text())
+    if handle.draining:
+        return conn.respond(http.HTTPStatus.SERVICE_UNAVAILABLE, "server is shutting down\n")
+    return None
+
+
+def drop_session_if_refused(engine) -> Callable:
+    """`process_response`: a handshake that ends without an upgrade closes the session made for it."""
+
+    async def process_response(conn, request, response):
+        s = getattr(conn, "w2vla_session", None)
+        if s is not None and response.status_code != http.HTTPStatus.SWITCHING_PROTOCOLS:
+            conn.w2vla_session = None
+            await close_session_quietly(engine, s.session_id)
+
+    return process_response
+
+
+def reject(conn, err: errors.W2VLAError):
+    return conn.respond(err.http_status, json.dumps(error_dict(err)) + "\n")
+
+
+async def close_with_error(conn, err: errors.W2VLAError) -> None:
+    """openpi's error path: one text frame, then close 1011."""
+    try:
+        await conn.send(error_text(err))
+        await conn.close(CloseCode.INTERNAL_ERROR, "Error in the request; details in the previous frame.")
+    except ConnectionClosed:
+        pass
+
+
+async def close_session_quietly(engine, session_id: str) -> None:
+    """Session ops are quick dict updates under a lock (no inference), so they run on the loop directly."""
+    try:
+        engine.close_session(session_id)
+    except (errors.SessionError, errors.ServerUnavailableError):
+        pass  # already evicted, or the engine is shutting down and takes every session with it
+    except Exception:
+        log.warning("closing session %s failed", session_id, exc_info=True)
+
+
+# ----------------------------------------------------------------------------------------------- openpi
+def metadata_frame(engine, session_id: str, key_map: Mapping[str, str | None]) -> dict:
+    md = engine.metadata
+    d = codec.metadata_to_dict(md)
+    d.update(server="w2vla", protocol="openpi", session_id=session_id, openpi_key_map=dict(key_map))
+    return d
+
+
+def serve_openpi(engine, host: str = "127.0.0.1", port: int = 8000, token: str | None = None,
+                 key_map: Mapping[str, str | None] | None = None, *,
+                 max_message_bytes: int | None = DEFAULT_MAX_MESSAGE_BYTES) -> WsHandle:
+    """Serve `engine` with openpi's websocket protocol on its own thread; returns once listening (port 0 picks
+    one). `key_map` replaces DEFAULT_KEY_MAP (openpi key -> view name / "state" / "instruction" / None)."""
+    md = engine.metadata
+    mapper = KeyMapper(key_map, tuple(md.main_views) + tuple(md.wrist_views))
+    handle = WsHandle("openpi", host)
+
+    async def process_request(conn, request):
+        r = http_probe(engine, token, handle, conn, request)
+        if r is not None:
+            return r
+        if "websocket" not in request.headers.get("Upgrade", "").lower():
+            return None  # the websocket layer answers 426
+        try:
+            conn.w2vla_session = engine.create_session("")
+        except Exception as e:  # noqa: BLE001 - refused with the typed error's HTTP status
+            return reject(conn, as_typed_error(e, log, context="openpi create session"))
+        return None
+
+    async def handler(conn) -> None:
+        session = getattr(conn, "w2vla_session", None)
+        if session is None:  # pragma: no cover - the handshake always creates one
+            await close_with_error(conn, errors.InferenceError("no session for this connection"))
+            return
+        sid = session.session_id
+        pk = packer()
+        step = session.next_step
+        prev_total_ms: float | None = None
+        log.info("openpi: %s connected, session %s", conn.remote_address, sid)
+        try:
+            await conn.send(pk.pack(metadata_frame(engine, sid, mapper.key_map)))
+            while True:
+                try:
+                    msg = await conn.recv()
+                except ConnectionClosed:
+                    break
+                t0 = time.perf_counter()
+                handle.inflight += 1
+                origin: dict[str, str] = {}
+                try:
+                    if handle.draining:
+                        raise errors.ServerUnavailableError("server is shutting down", field="server",
+                                                            expected="serving", got="draining", session_id=sid)
+                    if isinstance(msg, str):
+                        raise _bad("message", "a binary msgpack-numpy frame", "a text frame")
+                    obs, origin = mapper.observation(unpackb(msg), sid, step)
+                    t1 = time.perf_counter()
+                    chunk = await engine.act_async(obs)
+                    infer_ms = (time.perf_counter() - t1) * 1e3
+                    step += 1
+                    timing = {"infer_ms": infer_ms}
+                    if prev_total_ms is not None:
+                        timing["prev_total_ms"] = prev_total_ms
+                    reply = {"actions": np.asarray(chunk.actions, dtype=np.float32), "server_timing": timing,
+                             "policy_timing": {"infer_ms": float(chunk.timings.total_ms)},
+                             "start_step": int(chunk.start_step), "request_id": chunk.request_id}
+                    await conn.send(pk.pack(reply))
+                except ConnectionClosed:
+                    log.info("openpi: session %s: client left before its reply", sid)
+                    break
+                except Exception as e:  # noqa: BLE001 - every failure becomes one typed error (text + 1011)
+                    err = mapper.annotate(as_typed_error(e, log, context=f"openpi infer (session {sid})"), origin)
+                    err.session_id = err.session_id or sid
+                    log.info("openpi: session %s -> %s: %s", sid, err.code, err)
+                    await close_with_error(conn, err)
+                    break
+                finally:
+                    handle.inflight -= 1
+                prev_total_ms = (time.perf_counter() - t0) * 1e3
+        finally:
+            await close_session_quietly(engine, sid)
+            log.info("openpi: session %s closed", sid)
+
+    handle.start(port, handler, process_request, max_message_bytes, process_response=drop_session_if_refused(engine))
+    log.debug("openpi websocket listening on %s", handle.url)
+    return handle
+
+
+__all__ = [
+    "DEFAULT_KEY_MAP",
+    "KeyMapper",
+    "WsHandle",
+    "pack_array",
+    "packer",
+    "serve_openpi",
+    "unpack_array",
+    "unpackb",
+]

@@ -1,0 +1,133 @@
+"""`w2vla-serve` as a subprocess: loads a checkpoint, logs each transport's real port, SIGTERM drains and exits 0;
+argument handling and lazy transports in process."""
+
+from __future__ import annotations
+
+import os
+import queue
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import grpc
+import pytest
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+from w2vla_client import codec
+from w2vla_client.proto.w2vla.v1 import policy_pb2 as pb
+from w2vla_client.proto.w2vla.v1 import policy_pb2_grpc as rpc
+from w2vla_server import cli
+from w2vla_server.config import ServerConfig
+from w2vla_server.grpc_service import client_options
+from w2vla_server.testing import make_observation, start_server, tiny_checkpoint
+
+
+class Proc:
+    """A running `python -m w2vla_server ...` whose stderr lines are collected by a thread."""
+
+    def __init__(self, args: list[str]) -> None:
+        env = dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1")
+        self.p = subprocess.Popen([sys.executable, "-m", "w2vla_server", *args], stderr=subprocess.PIPE,
+                                  stdout=subprocess.DEVNULL, text=True, env=env)
+        self.lines: queue.Queue[str] = queue.Queue()
+        self.log: list[str] = []
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self) -> None:
+        for line in self.p.stderr:
+            self.log.append(line)
+            self.lines.put(line)
+
+    def wait_for(self, pattern: str, timeout: float = 60.0) -> re.Match:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            try:
+                line = self.lines.get(timeout=0.2)
+            except queue.Empty:
+                if self.p.poll() is not None:
+                    break
+                continue
+            m = re.search(pattern, line)
+            if m:
+                return m
+        raise AssertionError(f"{pattern!r} not logged; log:\n{''.join(self.log)}")
+
+    def kill(self) -> None:
+        if self.p.poll() is None:
+            self.p.kill()
+            self.p.wait(10)
+
+
+def test_sigterm_drains_in_flight_requests_and_exits_0(tmp_path):
+    ckpt = tiny_checkpoint(tmp_path / "ckpt", seed=2)
+    proc = Proc(["--ckpt", str(ckpt), "--grpc-port", "0", "--no-http", "--max-batch", "8", "--max-wait-ms", "600",
+                 "--seed", "0", "--device", "cpu"])
+    try:
+        port = int(proc.wait_for(r"grpc listening on grpc://127\.0\.0\.1:(\d+)").group(1))
+        proc.wait_for(r"ready \(warm-up")
+        ch = grpc.insecure_channel(f"127.0.0.1:{port}", options=client_options())
+        grpc.channel_ready_future(ch).result(timeout=10)
+        stub = rpc.PolicyServiceStub(ch)
+        health = health_pb2_grpc.HealthStub(ch)
+        assert health.Check(health_pb2.HealthCheckRequest(), timeout=5).status == \
+            health_pb2.HealthCheckResponse.SERVING
+        md = codec.decode_metadata(stub.GetMetadata(pb.Empty(), timeout=5))
+        assert md.model_id == "ckpt"
+        a = stub.CreateSession(pb.CreateSessionRequest(), timeout=5).session_id
+        b = stub.CreateSession(pb.CreateSessionRequest(), timeout=5).session_id
+        stub.Act(codec.encode_observation(make_observation(md, b, 0)), timeout=10)
+        # a's request now waits up to 600 ms for b to join its batch: SIGTERM arrives while it is in flight
+        fut = stub.Act.future(codec.encode_observation(make_observation(md, a, 0)), timeout=10)
+        time.sleep(0.2)
+        proc.p.send_signal(signal.SIGTERM)
+        chunk = codec.decode_chunk(fut.result(timeout=10))
+        assert chunk.start_step == 0 and chunk.session_id == a
+        assert proc.p.wait(timeout=20) == 0
+        text = "".join(proc.log)
+        assert "SIGTERM received: draining" in text and "stopped" in text and "Traceback" not in text
+        ch.close()
+    finally:
+        proc.kill()
+
+
+def test_argument_handling():
+    a = cli.build_parser().parse_args(["--no-http", "--grpc-port", "0", "--zenoh-listen", "tcp/127.0.0.1:0",
+                                       "--openpi-key", "observation/image=main", "--token", "t", "--device", "cpu"])
+    cfg = cli.config_from_args(a)
+    assert cfg.http_port is None and cfg.grpc_port == 0 and cfg.zenoh and cfg.token == "t"
+    assert cfg.enabled_transports() == ("grpc", "zenoh") and cfg.openpi_view_map == (("observation/image", "main"),)
+    assert cli.transport_kwargs("zenoh", cfg)["listen"] == ["tcp/127.0.0.1:0"]
+    d = cli.config_from_args(cli.build_parser().parse_args(["--device", "cpu"]))
+    assert (d.host, d.grpc_port, d.http_port, d.openpi_port, d.starvla_port, d.zenoh) == \
+        ("127.0.0.1", 50051, 8000, None, None, False)
+    assert cli.main(["--no-grpc", "--no-http"]) == 2
+    with pytest.raises(SystemExit):
+        cli.build_parser().parse_args(["--grpc-port", "70000"])
+
+
+def test_no_ckpt_falls_back_to_random_preset_with_a_warning(caplog):
+    if cli.bundled_checkpoint("tiny") is not None:
+        pytest.skip("a bundled tiny checkpoint exists")
+    with caplog.at_level("WARNING", logger="w2vla_server"):
+        model, source = cli.load_model(None, "tiny")
+    assert "random tiny" in source and "RANDOM weights" in caplog.text
+    assert type(model).__name__ == "W2VLA"
+
+
+def test_every_transport_starts_lazily_on_port_0():
+    for mod in ("fastapi", "uvicorn", "zenoh", "websockets", "msgpack"):
+        pytest.importorskip(mod)
+    with start_server(transports=("grpc", "http", "zenoh", "openpi", "starvla"), warmup=False) as s:
+        assert set(s.handles) == {"grpc", "http", "zenoh", "openpi", "starvla"}
+        assert all(int(h.port) > 0 for h in s.handles.values())
+        assert s.http_url.startswith("http://127.0.0.1:") and s.openpi_url.startswith("ws://127.0.0.1:")
+        assert s.zenoh_endpoint.startswith("tcp/127.0.0.1:")
+
+
+def test_a_port_in_use_fails_with_a_clear_message():
+    with start_server(transports=("grpc",), warmup=False) as s:
+        cfg = ServerConfig(grpc_port=s.grpc_port, http_port=None)
+        with pytest.raises(cli.TransportError, match="--grpc-port.*cannot listen"):
+            cli.start_transports(s.engine, cfg)
