@@ -1,0 +1,721 @@
+"""The real-time chunk controller: the robot's control loop never waits on the network.
+
+    >>> from w2vla_client import RealtimeController, W2VLAClient       # doctest: +SKIP
+    >>> client = W2VLAClient("127.0.0.1:50051")                        # doctest: +SKIP
+    >>> ctrl = RealtimeController(client, control_hz=500, get_observation=robot.observe,
+    ...                           send_action=robot.command, step_dims=[6])   # doctest: +SKIP
+    >>> with ctrl:                                                     # doctest: +SKIP
+    ...     time.sleep(10.0)                                           # the loop runs on its own thread
+    >>> ctrl.stats()                                                   # doctest: +SKIP
+
+Two threads meet at two pointer swaps under one short lock:
+
+* The **request thread** owns all network I/O. Chunks live on one grid of policy steps (`policy_hz`, from the
+  server's metadata): a chunk computed from the observation taken at grid step k has its action i at step k + i.
+  After each chunk arrives it picks the step of the next observation as late as the measured delay allows (so the
+  next chunk lands, and its crossfade ends, before the current chunk runs out), sleeps until that step's time,
+  takes the observation, calls `policy.act` (blocking, on this thread only), and hands the chunk over.
+* The **control side** (the push loop thread at `control_hz`, or the robot's own loop through `action_at(t)` /
+  `step()`) only reads the current chunk, switches to a newer one when it is there, interpolates to the control
+  rate and blends the switch. Nothing on this side can block on I/O.
+
+Switching: `blend="crossfade"` fades from the old chunk to the new one over `crossfade_steps` policy steps;
+`blend="rtc"` also sends `RTCRequest(d, s, prev_chunk_start_step)` so the server guides the new chunk's first d
+actions onto the old plan (reference: openpi_rtc.md §4); `blend="none"` switches at once. The delay estimate
+that sets d and the request time is a decaying maximum over a sliding window of recent delays: a spike is
+honoured at once and forgotten over a few requests (LeRobot's RTC tracker is a running max that never forgets).
+
+Interpolation is linear per dimension, except `step_dims` (grippers): those hold each action for its whole step
+and switch to the new chunk at once, never ramp. When the current chunk has run out and no newer one has come
+(starvation), the last action is held, or `safe_action` is sent, and it is counted.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections import deque
+from dataclasses import asdict, dataclass, replace
+from typing import Any, Callable, Deque, Dict, Mapping, Optional, Protocol, Sequence, Tuple, Union
+
+import numpy as np
+
+from w2vla_client import errors
+from w2vla_client.types import ActionChunk, Metadata, Observation, RTCRequest
+
+log = logging.getLogger("w2vla_client.controller")
+
+BLEND_MODES = ("crossfade", "rtc", "none")
+INTERPOLATIONS = ("linear", "step")
+
+
+class Policy(Protocol):
+    """What the controller needs: `W2VLAClient` is one; a test's in-process fake is another."""
+
+    @property
+    def metadata(self) -> Metadata: ...
+
+    def act(self, obs: Any) -> ActionChunk: ...
+
+
+# ----------------------------------------------------------------------------------------------- delay estimate
+class DelayEstimator:
+    """A decaying maximum over the last `window` delays: `max_i delay_i * decay**age_i` (age 0 = newest).
+
+        >>> est = DelayEstimator(window=8, decay=0.5, initial_s=0.1)
+        >>> est.estimate()
+        0.1
+        >>> for d in (0.05, 0.4, 0.05, 0.05, 0.05, 0.05):
+        ...     est.add(d)
+        >>> round(est.estimate(), 4)   # the 0.4 spike, four samples old, weighs 0.4 * 0.5**4 = 0.025 < 0.05
+        0.05
+    """
+
+    def __init__(self, window: int = 16, decay: float = 0.85, initial_s: float = 0.1) -> None:
+        if window < 1:
+            raise ValueError(f"window: expected >= 1, got {window}")
+        if not 0.0 < decay <= 1.0:
+            raise ValueError(f"decay: expected in (0, 1], got {decay}")
+        self.window = int(window)
+        self.decay = float(decay)
+        self.initial_s = float(initial_s)
+        self._samples: Deque[float] = deque(maxlen=self.window)
+        self._weights = decay ** np.arange(self.window)
+
+    def add(self, delay_s: float) -> None:
+        self._samples.appendleft(float(delay_s))
+
+    def estimate(self) -> float:
+        if not self._samples:
+            return self.initial_s
+        s = np.fromiter(self._samples, dtype=np.float64, count=len(self._samples))
+        return float(np.max(s * self._weights[: len(s)]))
+
+    def __len__(self) -> int:
+        return len(self._samples)
+
+
+# ----------------------------------------------------------------------------------------------- one chunk on the grid
+class TimedChunk:
+    """A chunk placed in time: action i at `t0 + i / hz`; `value(t)` interpolates it per dimension.
+
+    Linear dims ramp between neighbouring actions; step dims (a boolean mask) hold action i over [i, i + 1).
+    Before t0 it gives action 0, after the last action it holds the last one (`exhausted(t)` says so).
+    """
+
+    __slots__ = (
+        "_dz",
+        "actions",
+        "horizon",
+        "hz",
+        "k0",
+        "max_step_change",
+        "request_id",
+        "session_recreated",
+        "start_step",
+        "t0",
+        "t_arrival",
+    )
+
+    def __init__(self, actions: np.ndarray, t0: float, hz: float, step_mask: np.ndarray, k0: int = 0,
+                 start_step: int = 0, t_arrival: float = 0.0, request_id: str = "",
+                 session_recreated: bool = False) -> None:
+        a = np.array(actions, dtype=np.float64)  # a private copy: the wire array is read-only
+        assert a.ndim == 2 and a.shape[0] >= 1, a.shape  # (H, A)
+        self.actions = a
+        dz = np.diff(a, axis=0)  # (H-1, A)
+        dz[:, step_mask] = 0.0
+        self._dz = dz
+        self.t0 = float(t0)
+        self.hz = float(hz)
+        self.horizon = int(a.shape[0])
+        self.k0 = int(k0)
+        self.start_step = int(start_step)
+        self.t_arrival = float(t_arrival)
+        self.request_id = request_id
+        self.session_recreated = session_recreated
+        lin = ~step_mask
+        self.max_step_change = float(np.max(np.abs(dz[:, lin]))) if dz.size and lin.any() else 0.0
+
+    @property
+    def t_end(self) -> float:
+        """Time of the last action."""
+        return self.t0 + (self.horizon - 1) / self.hz
+
+    def exhausted(self, t: float) -> bool:
+        return t > self.t_end + 1e-9
+
+    def value(self, t: float) -> np.ndarray:
+        x = (t - self.t0) * self.hz
+        if x <= 0.0:
+            return self.actions[0].copy()
+        i = int(x + 1e-9)  # a time on the grid belongs to its step despite rounding
+        if i >= self.horizon - 1:
+            return self.actions[-1].copy()
+        return self.actions[i] + (x - i) * self._dz[i]
+
+
+def _step_mask(action_dim: int, interpolation: Union[str, Sequence[str]], step_dims: Sequence[int]) -> np.ndarray:
+    if isinstance(interpolation, str):
+        kinds = [interpolation] * action_dim
+    else:
+        kinds = list(interpolation)
+        if len(kinds) != action_dim:
+            raise ValueError(f"interpolation: expected {action_dim} entries (one per action dim), got {len(kinds)}")
+    bad = [k for k in kinds if k not in INTERPOLATIONS]
+    if bad:
+        raise ValueError(f"interpolation: expected each of {INTERPOLATIONS}, got {bad[0]!r}")
+    mask = np.array([k == "step" for k in kinds], dtype=bool)
+    for d in step_dims:
+        if not -action_dim <= int(d) < action_dim:
+            raise ValueError(f"step_dims: dim {d} out of range for action_dim {action_dim}")
+        mask[int(d)] = True
+    return mask
+
+
+# ----------------------------------------------------------------------------------------------- stats
+def _pct(values: Sequence[float], q: float) -> float:
+    return float(np.percentile(np.asarray(values, dtype=np.float64), q)) if len(values) else float("nan")
+
+
+@dataclass(frozen=True)
+class ControllerStats:
+    """A snapshot of the controller's counters (milliseconds where the name says so)."""
+
+    ticks: int = 0
+    # Ticks on which the current chunk had run out and no newer chunk had come (the last/safe action was held).
+    starved_ticks: int = 0
+    # Times the controller went from fed to starved.
+    starvation_events: int = 0
+    chunks_received: int = 0
+    # Switches from one chunk to a newer one (the first chunk of a run is not one).
+    chunk_switches: int = 0
+    request_errors: int = 0
+    last_error: str = ""
+    # Chunks the server made for a re-created session (server restart or eviction).
+    sessions_recreated: int = 0
+    # Chunks that arrived after their own last action was due (used anyway, counted).
+    stale_chunks: int = 0
+    # Duration of policy.act, over the recent window (the first request, often a warm-up, is in first_latency_ms).
+    latency_p50_ms: float = float("nan")
+    latency_p90_ms: float = float("nan")
+    latency_p99_ms: float = float("nan")
+    latency_max_ms: float = float("nan")
+    first_latency_ms: float = float("nan")
+    # Current delay estimate (observation time -> chunk in hand) and the d it gives, in policy steps.
+    delay_estimate_ms: float = float("nan")
+    delay_steps: int = 0
+    # Largest tick-to-tick change of the sent action (linear dims, max-abs) during a switch window.
+    max_switch_jump: float = 0.0
+    # Largest gap between the new and the old chunk at the moment of a switch (before blending).
+    max_switch_gap: float = 0.0
+    # Largest step-to-step change inside any chunk received (linear dims): the reference for smoothness.
+    max_intra_chunk_step: float = 0.0
+    # Recent per-switch values, oldest first.
+    switch_jumps: Tuple[float, ...] = ()
+    switch_gaps: Tuple[float, ...] = ()
+    # Push loop only: how late each tick woke (p50/p99/max) and the longest tick body (interpolate + send).
+    tick_jitter_p50_ms: float = float("nan")
+    tick_jitter_p99_ms: float = float("nan")
+    tick_jitter_max_ms: float = float("nan")
+    max_tick_compute_ms: float = float("nan")
+    # Push loop only: ticks dropped because the loop woke more than one period late.
+    overruns: int = 0
+    # How late the request thread woke for a planned observation (CPU starvation of that thread shows here).
+    max_request_wake_late_ms: float = 0.0
+
+    def as_dict(self) -> Dict[str, Any]:
+        d = asdict(self)
+        d["switch_jumps"] = list(self.switch_jumps)
+        d["switch_gaps"] = list(self.switch_gaps)
+        return d
+
+
+# ----------------------------------------------------------------------------------------------- the controller
+class RealtimeController:
+    """Plays a policy's chunks at the control rate without ever blocking the control loop on the network.
+
+    Args:
+        policy: anything with `act(obs) -> ActionChunk` and `metadata` (`W2VLAClient`, or an in-process policy).
+        control_hz: rate of the push loop (`send_action` calls per second). The pull API accepts any rate.
+        get_observation: `() -> dict | Observation`, called on the request thread right at each request's step.
+            Without it, feed observations with `set_observation(obs)` (the latest one is used).
+        send_action: `(np.ndarray) -> None`; given, `start()` runs the push loop thread at `control_hz`.
+            Without it, call `action_at(t)` / `step()` from your own loop.
+        policy_hz: rate of the actions inside a chunk; default the server's `metadata.control_hz`.
+        blend: "crossfade" (default), "rtc" (send d and s, the server guides the prefix) or "none".
+        crossfade_steps: crossfade length in policy steps (float; default 2 for crossfade, 0 for rtc).
+        interpolation: "linear" / "step", or one per action dim. `step_dims`: dims held as steps (grippers).
+        safe_action: sent while starved instead of holding the last action: an array, or a callable
+            `(last_action) -> action`.
+        execution_steps: fixed s (actions of a chunk run before the next request) if you want requests more often
+            than the delay requires; never later than the latency-safe step. Default: as late as safe.
+        delay_window / delay_decay / initial_delay_s: the delay estimator (see DelayEstimator); RTC's d is the
+            estimate in policy steps, rounded up.
+        request_margin_s: slack added to the estimate when choosing when to request: the next chunk is planned
+            to land, and its crossfade to end, this long before the current chunk's last action (it absorbs a
+            late wake-up of the request thread and latency above the estimate).
+        rtc_mode / rtc_max_guidance: passed through in `RTCRequest`.
+        spin_s: the push loop busy-waits the last `spin_s` seconds before each tick (less jitter, more CPU).
+        retry_backoff_s: (first, max) wait after a failed request before the next one.
+        clock / sleep: monotonic clock and sleep (seconds); `action_at(t)` takes times from this clock.
+    """
+
+    def __init__(self, policy: Policy, control_hz: float = 500.0,
+                 get_observation: Optional[Callable[[], Union[Mapping, Observation]]] = None,
+                 send_action: Optional[Callable[[np.ndarray], Any]] = None, *,
+                 policy_hz: Optional[float] = None, blend: str = "crossfade",
+                 crossfade_steps: Optional[float] = None, interpolation: Union[str, Sequence[str]] = "linear",
+                 step_dims: Sequence[int] = (), safe_action: Union[None, np.ndarray, Callable] = None,
+                 execution_steps: Optional[int] = None, min_execution_steps: int = 1, delay_window: int = 16,
+                 delay_decay: float = 0.85, initial_delay_s: float = 0.1, request_margin_s: float = 0.05,
+                 rtc_mode: str = "vjp", rtc_max_guidance: float = 0.0, spin_s: float = 0.0,
+                 retry_backoff_s: Tuple[float, float] = (0.02, 1.0), stats_window: int = 10000,
+                 clock: Callable[[], float] = time.monotonic, sleep: Callable[[float], Any] = time.sleep) -> None:
+        if blend not in BLEND_MODES:
+            raise ValueError(f"blend: expected one of {BLEND_MODES}, got {blend!r}")
+        if control_hz <= 0:
+            raise ValueError(f"control_hz: expected > 0, got {control_hz}")
+        self.policy = policy
+        md = policy.metadata
+        self.metadata = md
+        self.control_hz = float(control_hz)
+        self.policy_hz = float(policy_hz if policy_hz is not None else md.control_hz)
+        if not self.policy_hz > 0:
+            raise ValueError(f"policy_hz: expected > 0 (or metadata.control_hz > 0), got {self.policy_hz}")
+        self.get_observation = get_observation
+        self.send_action = send_action
+        self.blend = blend
+        if crossfade_steps is None:
+            crossfade_steps = 0.0 if blend in ("rtc", "none") else 2.0
+        if crossfade_steps < 0:
+            raise ValueError(f"crossfade_steps: expected >= 0, got {crossfade_steps}")
+        self.crossfade_steps = 0.0 if blend == "none" else float(crossfade_steps)
+        self.action_dim = int(md.action_dim)
+        self._interp_spec = (interpolation, tuple(step_dims))
+        self._step_mask: Optional[np.ndarray] = None
+        self._lin_f = np.empty(0)
+        self._lin_any = False
+        if self.action_dim > 0:
+            self._set_mask(_step_mask(self.action_dim, interpolation, step_dims))
+        self.safe_action = safe_action
+        self.execution_steps = execution_steps
+        self.min_execution_steps = max(1, int(min_execution_steps))
+        self.request_margin_s = float(request_margin_s)
+        self.rtc_mode = rtc_mode
+        self.rtc_max_guidance = float(rtc_max_guidance)
+        self.spin_s = float(spin_s)
+        self.retry_backoff_s = (float(retry_backoff_s[0]), float(retry_backoff_s[1]))
+        self.clock = clock
+        self.sleep = sleep
+        self.delays = DelayEstimator(delay_window, delay_decay, initial_delay_s)
+
+        self._lock = threading.Lock()
+        self._stop = threading.Event()  # a new one per start(): a thread left over from a stopped run sees its own
+        self._stop.set()
+        self._first_chunk = threading.Event()
+        self._request_thread: Optional[threading.Thread] = None
+        self._control_thread: Optional[threading.Thread] = None
+        self._obs: Union[None, Mapping, Observation] = None
+        self._obs_event = threading.Event()
+        self.error: Optional[BaseException] = None  # what stopped the push loop, if anything did
+
+        # The grid: policy step k is at t_origin + k / policy_hz.
+        self._t_origin: Optional[float] = None
+        # Request thread side.
+        self._latest: Optional[TimedChunk] = None
+        self._rtc_ok = False
+        # Hand-over slot.
+        self._pending: Optional[TimedChunk] = None
+        # Control side.
+        self._cur: Optional[TimedChunk] = None
+        self._prev_value: Optional[Callable[[float], np.ndarray]] = None
+        self._switch_t = -math.inf
+        self._last_out: Optional[np.ndarray] = None
+        self._starved = False
+        self._in_switch = False
+
+        # Counters.
+        self._n = dict(ticks=0, starved_ticks=0, starvation_events=0, chunks_received=0, chunk_switches=0,
+                       request_errors=0, sessions_recreated=0, stale_chunks=0, overruns=0)
+        self._last_error = ""
+        self._latencies: Deque[float] = deque(maxlen=1000)
+        self._first_latency = float("nan")
+        self._max_jump = 0.0
+        self._max_gap = 0.0
+        self._max_intra = 0.0
+        self._cur_jump = 0.0
+        self._jumps: Deque[float] = deque(maxlen=256)
+        self._gaps: Deque[float] = deque(maxlen=256)
+        self._logged_starvations = 0
+        self._max_wake_late = 0.0
+        self._stats_window = int(stats_window)
+        self._jitter = np.full(self._stats_window, np.nan)
+        self._compute = np.full(self._stats_window, np.nan)
+        self._jit_i = 0
+        self._max_compute = float("nan")
+
+    def _set_mask(self, mask: np.ndarray) -> None:
+        self._step_mask = mask
+        self._lin_f = (~mask).astype(np.float64)  # (A,) 1 on linear dims, 0 on step dims
+        self._lin_any = bool((~mask).any())
+
+    # ------------------------------------------------------------------------------------------- lifecycle
+    def start(self, wait: bool = True, timeout_s: float = 30.0) -> "RealtimeController":
+        """Start the request thread (and the push loop if `send_action` was given).
+
+        With `wait`, blocks until the first chunk is in (raises ServerUnavailableError after `timeout_s`); the push
+        loop always starts ticking only once the first chunk is in, so its first tick has something to play.
+        """
+        if self.running:
+            raise RuntimeError("controller already started")
+        stop = threading.Event()
+        self._stop = stop
+        self.error = None
+        self._request_thread = threading.Thread(target=self._request_loop, args=(stop,), name="w2vla-requests",
+                                                daemon=True)
+        self._request_thread.start()
+        if self.send_action is not None:
+            self._control_thread = threading.Thread(target=self._control_loop, args=(stop,), name="w2vla-control",
+                                                    daemon=True)
+            self._control_thread.start()
+        if wait and not self.wait_for_first_chunk(timeout_s):
+            err = self._last_error or "no reply yet"
+            self.stop()
+            raise errors.ServerUnavailableError(f"no first chunk within {timeout_s} s ({err})")
+        return self
+
+    def wait_for_first_chunk(self, timeout_s: Optional[float] = None) -> bool:
+        return self._first_chunk.wait(timeout_s)
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        """Stop both threads. A request in flight is abandoned: its chunk is dropped when it comes."""
+        self._stop.set()
+        self._obs_event.set()
+        for th in (self._control_thread, self._request_thread):
+            if th is not None and th is not threading.current_thread():
+                th.join(timeout_s)
+        self._control_thread = None
+        self._request_thread = None
+
+    @property
+    def running(self) -> bool:
+        return not self._stop.is_set()
+
+    def reset(self) -> None:
+        """New episode: stop, forget every chunk and the grid, and reset the policy's session if it can.
+
+        Counters are kept. Call `start()` again to go on."""
+        self.stop()
+        reset = getattr(self.policy, "reset", None)
+        if callable(reset):
+            reset()
+        with self._lock:
+            self._t_origin = None
+            self._latest = self._pending = self._cur = None
+            self._prev_value = None
+            self._switch_t = -math.inf
+            self._last_out = None
+            self._starved = self._in_switch = False
+            self._rtc_ok = False
+            self._obs = None
+            self._first_chunk.clear()
+
+    def __enter__(self) -> "RealtimeController":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    def set_observation(self, obs: Union[Mapping, Observation]) -> None:
+        """Without `get_observation`: hand in the robot's latest observation (cheap, never blocks)."""
+        self._obs = obs
+        self._obs_event.set()
+
+    # ------------------------------------------------------------------------------------------- the control side
+    def step(self) -> np.ndarray:
+        """The action for now (pull API, for a loop you run yourself)."""
+        return self.action_at(self.clock())
+
+    def action_at(self, t: Optional[float] = None) -> np.ndarray:
+        """The action to apply at time `t` (the controller's clock, default now). Never blocks on I/O.
+
+        Call it once per control tick with non-decreasing times: it switches chunks, blends and counts.
+        """
+        if t is None:
+            t = self.clock()
+        pend = self._pending
+        if pend is not None and t >= pend.t_arrival:
+            self._switch(pend, t)
+        cur = self._cur
+        n = self._n
+        n["ticks"] += 1
+        if cur is None:
+            out = self._starved_action()
+            if out is None:
+                raise errors.ServerUnavailableError("no action chunk yet (start() waits for the first one)")
+            return out
+        if cur.exhausted(t):
+            if not self._starved:
+                self._starved = True
+                n["starvation_events"] += 1
+            n["starved_ticks"] += 1
+            out = self._starved_action()
+            self._last_out = out
+            return out
+        self._starved = False
+        out = cur.value(t)
+        if self._in_switch:
+            cf_s = self.crossfade_steps / self.policy_hz
+            if t < self._switch_t + cf_s and self._prev_value is not None:
+                w = (t - self._switch_t) / cf_s
+                old = self._prev_value(t)
+                out += (1.0 - w) * (old - out) * self._lin_f  # step dims take the new chunk's value at once
+            last = self._last_out
+            if last is not None and self._lin_any:
+                jump = float(np.max(np.abs((out - last) * self._lin_f)))
+                if jump > self._cur_jump:
+                    self._cur_jump = jump
+            if t >= self._switch_t + cf_s:
+                self._close_switch()
+        self._last_out = out
+        return out
+
+    def _close_switch(self) -> None:
+        self._in_switch = False
+        self._jumps.append(self._cur_jump)
+        if self._cur_jump > self._max_jump:
+            self._max_jump = self._cur_jump
+
+    def _starved_action(self) -> Optional[np.ndarray]:
+        sa = self.safe_action
+        if sa is not None:
+            return np.array(sa(self._last_out) if callable(sa) else sa, dtype=np.float64)
+        if self._last_out is not None:
+            return self._last_out.copy()
+        cur = self._cur
+        return None if cur is None else cur.actions[-1].copy()
+
+    def _switch(self, new: TimedChunk, t: float) -> None:
+        with self._lock:
+            if self._pending is new:
+                self._pending = None
+        old = self._cur
+        if self._in_switch:  # a switch inside a switch: close the open one's record first
+            self._close_switch()
+        self._cur = new
+        if old is None:  # the first chunk of a run: nothing to switch from
+            self._prev_value = None
+            return
+        self._n["chunk_switches"] += 1
+        if self._starved or self._last_out is None:  # fade from what the robot was really sent
+            held = self._starved_action()
+            old_value: Callable[[float], np.ndarray] = lambda _t, _h=held: _h
+        else:
+            old_value = old.value
+        if self._lin_any:
+            gap = float(np.max(np.abs((new.value(t) - old_value(t)) * self._lin_f)))
+            self._gaps.append(gap)
+            if gap > self._max_gap:
+                self._max_gap = gap
+        self._prev_value = old_value
+        self._switch_t = t
+        self._in_switch = True
+        self._cur_jump = 0.0
+
+    # ------------------------------------------------------------------------------------------- the push loop
+    def _control_loop(self, stop: threading.Event) -> None:
+        while not self._first_chunk.wait(0.05):
+            if stop.is_set():
+                return
+        period = 1.0 / self.control_hz
+        clock, sleep, spin, send = self.clock, self.sleep, self.spin_s, self.send_action
+        assert send is not None
+        t_next = clock()
+        i = 0
+        w = self._stats_window
+        try:
+            while not stop.is_set():
+                t_next += period
+                while True:
+                    rem = t_next - clock()
+                    if rem <= 0.0:
+                        break
+                    if rem > spin:
+                        sleep(rem - spin)
+                    # else: busy-wait the last `spin` seconds
+                t_wake = clock()
+                late = t_wake - t_next
+                if late > period:  # woke more than a period late: drop the missed ticks, never burst
+                    self._n["overruns"] += int(late / period)
+                    t_next = t_wake
+                send(self.action_at(t_wake))
+                dt = clock() - t_wake
+                j = i % w
+                self._jitter[j] = late
+                self._compute[j] = dt
+                i += 1
+                self._jit_i = i
+                if not dt <= self._max_compute:  # also replaces the initial nan
+                    self._max_compute = dt
+        except BaseException as e:  # a robot-side error stops the controller; it is kept for the caller
+            self.error = e
+            log.exception("control loop stopped")
+            stop.set()
+
+    # ------------------------------------------------------------------------------------------- the request thread
+    def _grid_t(self, k: int) -> float:
+        assert self._t_origin is not None
+        return self._t_origin + k / self.policy_hz
+
+    def _plan(self, latest: TimedChunk) -> Tuple[int, int]:
+        """(grid step of the next observation, d in policy steps) from the latest chunk and the delay estimate."""
+        est = self.delays.estimate()
+        d = int(math.ceil(est * self.policy_hz - 1e-9))
+        d_f = (est + self.request_margin_s) * self.policy_hz
+        # The next chunk must arrive, and its crossfade end, by the last action of this one.
+        s_safe = int(math.floor((latest.horizon - 1) - d_f - self.crossfade_steps))
+        s = s_safe if self.execution_steps is None else min(int(self.execution_steps), s_safe)
+        s = max(s, self.min_execution_steps)
+        assert self._t_origin is not None
+        now_k = (self.clock() - self._t_origin) * self.policy_hz
+        k = max(latest.k0 + s, int(math.ceil(now_k - 1e-9)))  # never a step already past
+        return k, d
+
+    def _take_observation(self, stop: threading.Event) -> Union[None, Mapping, Observation]:
+        if self.get_observation is not None:
+            return self.get_observation()
+        while self._obs is None and not stop.is_set():
+            self._obs_event.wait(0.05)
+            self._obs_event.clear()
+        return self._obs
+
+    def _request_loop(self, stop: threading.Event) -> None:
+        backoff = self.retry_backoff_s[0]
+        while not stop.is_set():
+            prev = self._latest
+            d = 0
+            if prev is None:
+                k = 0
+                self._t_origin = self.clock()  # the grid starts at the first observation
+            else:
+                k, d = self._plan(prev)
+                wait = self._grid_t(k) - self.clock()
+                if wait > 0 and stop.wait(wait):
+                    return
+            try:
+                # The chunk is placed at the time the observation was really taken (the thread may wake late),
+                # k is its grid step (RTC's s is counted on the grid).
+                t_obs = self.clock()
+                if prev is not None:
+                    late = t_obs - self._grid_t(k)
+                    if late > self._max_wake_late:
+                        self._max_wake_late = late
+                    k = max(k, int(round((t_obs - self._t_origin) * self.policy_hz)))
+                obs = self._take_observation(stop)
+                if stop.is_set():
+                    return
+                if self.blend == "rtc" and prev is not None and self._rtc_ok:
+                    s = k - prev.k0
+                    if 0 < s < prev.horizon:
+                        obs = self._with_rtc(obs, RTCRequest(
+                            delay_steps=max(0, min(d, prev.horizon - s)), executed_steps=s,
+                            prev_chunk_start_step=prev.start_step, mode=self.rtc_mode,
+                            max_guidance=self.rtc_max_guidance))
+                t_send = self.clock()
+                chunk = self.policy.act(obs)
+                t_recv = self.clock()
+                if stop.is_set():
+                    return
+                timed = self._accept(chunk, k, t_obs, t_recv)
+            except Exception as e:  # never kills the thread: the control side holds, this side retries
+                if stop.is_set():
+                    return
+                self._n["request_errors"] += 1
+                self._last_error = f"{type(e).__name__}: {e}"
+                self._rtc_ok = False
+                if isinstance(e, errors.W2VLAError):
+                    log.warning("request failed (%s); retrying in %.2f s", self._last_error, backoff)
+                else:
+                    log.exception("request failed; retrying in %.2f s", backoff)
+                if stop.wait(backoff):
+                    return
+                backoff = min(backoff * 2.0, self.retry_backoff_s[1])
+                continue
+            backoff = self.retry_backoff_s[0]
+            latency = t_recv - t_send
+            if self._n["chunks_received"] == 0:
+                self._first_latency = latency  # often a warm-up: kept out of the estimate and the percentiles
+            else:
+                self._latencies.append(latency)
+                self.delays.add(t_recv - t_obs)
+            self._n["chunks_received"] += 1
+            self._rtc_ok = True
+            with self._lock:
+                self._latest = timed
+                self._pending = timed
+            self._first_chunk.set()
+            self._log_starvation()
+
+    def _log_starvation(self) -> None:
+        """Logging happens here, on the request thread: a log handler's I/O must never stall the control loop."""
+        ev = self._n["starvation_events"]
+        if ev > self._logged_starvations:
+            log.warning("starved %d time(s) so far (%d ticks held); delay estimate %.1f ms, last error: %s",
+                        ev, self._n["starved_ticks"], self.delays.estimate() * 1e3, self._last_error or "none")
+            self._logged_starvations = ev
+
+    def _with_rtc(self, obs: Union[Mapping, Observation], rtc: RTCRequest) -> Observation:
+        if not isinstance(obs, Observation):
+            from w2vla_client import codec  # the dict form has no rtc key: go through the dataclass
+
+            obs = codec.observation_from_dict(obs)
+        return replace(obs, rtc=rtc)
+
+    def _accept(self, chunk: ActionChunk, k: int, t_obs: float, t_recv: float) -> TimedChunk:
+        a = np.asarray(chunk.actions)
+        if a.ndim != 2 or a.shape[0] < 1:
+            raise errors.InferenceError(f"actions: expected a (H, A) chunk, got shape {a.shape}")
+        if self._step_mask is None:  # the metadata did not say the action dim: take it from the first chunk
+            self.action_dim = int(a.shape[1])
+            self._set_mask(_step_mask(self.action_dim, *self._interp_spec))
+        assert self._step_mask is not None
+        if a.shape[1] != self.action_dim:
+            raise errors.InferenceError(f"actions: expected {self.action_dim} action dims, got {a.shape[1]}")
+        if not np.all(np.isfinite(a)):
+            raise errors.InferenceError("actions: the chunk has NaN or inf values; not played")
+        timed = TimedChunk(a, t_obs, self.policy_hz, self._step_mask, k0=k, start_step=chunk.start_step,
+                           t_arrival=t_recv, request_id=chunk.request_id, session_recreated=chunk.session_recreated)
+        if chunk.session_recreated:
+            self._n["sessions_recreated"] += 1
+            log.warning("the server re-created the session (restart or eviction): its history starts over")
+        if timed.exhausted(t_recv):
+            self._n["stale_chunks"] += 1
+        if timed.max_step_change > self._max_intra:
+            self._max_intra = timed.max_step_change
+        return timed
+
+    # ------------------------------------------------------------------------------------------- stats
+    def stats(self) -> ControllerStats:
+        lat = [x * 1e3 for x in list(self._latencies)]
+        n = min(self._jit_i, self._stats_window)
+        jit = self._jitter[:n] * 1e3 if n else np.empty(0)
+        d_est = self.delays.estimate()
+        return ControllerStats(
+            **{k: int(v) for k, v in self._n.items()}, last_error=self._last_error,
+            latency_p50_ms=_pct(lat, 50), latency_p90_ms=_pct(lat, 90), latency_p99_ms=_pct(lat, 99),
+            latency_max_ms=max(lat) if lat else float("nan"), first_latency_ms=self._first_latency * 1e3,
+            delay_estimate_ms=d_est * 1e3,
+            delay_steps=int(math.ceil(d_est * self.policy_hz - 1e-9)),
+            max_request_wake_late_ms=self._max_wake_late * 1e3,
+            max_switch_jump=self._max_jump, max_switch_gap=self._max_gap, max_intra_chunk_step=self._max_intra,
+            switch_jumps=tuple(self._jumps), switch_gaps=tuple(self._gaps),
+            tick_jitter_p50_ms=_pct(jit, 50), tick_jitter_p99_ms=_pct(jit, 99),
+            tick_jitter_max_ms=float(np.max(jit)) if n else float("nan"),
+            max_tick_compute_ms=self._max_compute * 1e3)
+
+    @property
+    def current_chunk(self) -> Optional[TimedChunk]:
+        return self._cur

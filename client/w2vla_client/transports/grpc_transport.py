@@ -1,0 +1,115 @@
+"""gRPC transport: unary calls on one reused channel, a deadline on every call, the typed error from the trailer.
+
+    >>> from w2vla_client.transports.grpc_transport import GrpcTransport   # doctest: +SKIP
+    >>> t = GrpcTransport("127.0.0.1", 50051, token=None)                  # doctest: +SKIP
+    >>> t.get_metadata(5.0).action_dim                                     # doctest: +SKIP
+
+Channel options (reference/transport.md §4-5.1): message limits raised from grpc's 4 MiB, keepalive pings every
+20 s that the server permits (it allows one every 10 s), `grpc.enable_http_proxy=0` so `$http_proxy` is never used
+for a robot's LAN or loopback, and a short reconnect backoff (0.1 s up to 1 s instead of grpc's 1 s up to 120 s)
+so a restarted server is found again within a second. A call on a broken connection fails fast with UNAVAILABLE;
+`W2VLAClient` owns the retry policy. Unary, not the bidi stream: one deadline per step and nothing to restart.
+"""
+
+from __future__ import annotations
+
+from typing import Any, List, Optional, Sequence, Tuple
+
+import grpc
+
+from w2vla_client import errors
+from w2vla_client.proto.w2vla.v1 import policy_pb2 as pb
+from w2vla_client.transports import Transport, error_from_payload
+
+ERROR_KEY = "w2vla-error-bin"
+SERVICE = "/w2vla.v1.PolicyService/"
+# method -> (request type, reply type). The callables are made on the channel directly rather than through the
+# generated policy_pb2_grpc stub, whose import refuses any grpcio older than the grpcio-tools that generated it.
+_METHODS = {"GetMetadata": (pb.Empty, pb.Metadata), "CreateSession": (pb.CreateSessionRequest, pb.Session),
+            "ResetSession": (pb.SessionRequest, pb.Session), "CloseSession": (pb.SessionRequest, pb.Empty),
+            "Act": (pb.Observation, pb.ActionChunk)}
+# gRPC status -> our error code when the server sent no typed Error (connection trouble, grpc's own limits).
+_STATUS_TO_CODE = {
+    "INVALID_ARGUMENT": "INVALID_ARGUMENT", "OUT_OF_RANGE": "INVALID_ARGUMENT", "NOT_FOUND": "NOT_FOUND",
+    "FAILED_PRECONDITION": "FAILED_PRECONDITION", "RESOURCE_EXHAUSTED": "RESOURCE_EXHAUSTED",
+    "UNAVAILABLE": "UNAVAILABLE", "CANCELLED": "UNAVAILABLE", "ABORTED": "UNAVAILABLE",
+    "UNAUTHENTICATED": "UNAUTHENTICATED", "PERMISSION_DENIED": "UNAUTHENTICATED",
+    "DEADLINE_EXCEEDED": "DEADLINE_EXCEEDED",
+}
+
+
+def channel_options(max_message_bytes: int = 64 << 20) -> List[Tuple[str, Any]]:
+    return [("grpc.max_receive_message_length", int(max_message_bytes)),
+            ("grpc.max_send_message_length", int(max_message_bytes)),
+            ("grpc.keepalive_time_ms", 20_000), ("grpc.keepalive_timeout_ms", 10_000),
+            ("grpc.keepalive_permit_without_calls", 1), ("grpc.http2.max_pings_without_data", 0),
+            ("grpc.enable_http_proxy", 0),
+            ("grpc.initial_reconnect_backoff_ms", 100), ("grpc.min_reconnect_backoff_ms", 100),
+            ("grpc.max_reconnect_backoff_ms", 1000)]
+
+
+def error_from_rpc(e: grpc.RpcError) -> errors.W2VLAError:
+    """The exact typed error from the `w2vla-error-bin` trailer, else one mapped from the status code."""
+    code = e.code() if hasattr(e, "code") else None
+    name = code.name if code is not None else "UNAVAILABLE"
+    details = (e.details() if hasattr(e, "details") else "") or name
+    try:
+        trailers = e.trailing_metadata() if hasattr(e, "trailing_metadata") else None
+    except Exception:  # noqa: BLE001 - a call that never started has no trailers
+        trailers = None
+    for key, value in trailers or ():
+        if key == ERROR_KEY and isinstance(value, bytes):
+            return error_from_payload(value, _STATUS_TO_CODE.get(name, "INTERNAL"), details)
+    mapped = _STATUS_TO_CODE.get(name, "INTERNAL")
+    if mapped == "UNAVAILABLE":
+        return errors.ServerUnavailableError(f"gRPC server unavailable ({name}: {details})")
+    if mapped == "DEADLINE_EXCEEDED":
+        return errors.DeadlineExceededError(f"gRPC call exceeded its deadline ({details})")
+    return errors.from_code(mapped, f"gRPC {name}: {details}")
+
+
+class GrpcTransport(Transport):
+    name = "grpc"
+
+    def __init__(self, host: str, port: int, token: Optional[str] = None, max_message_bytes: int = 64 << 20,
+                 options: Optional[Sequence[Tuple[str, Any]]] = None) -> None:
+        self.address = f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
+        opts = dict(channel_options(max_message_bytes))
+        opts.update(dict(options or ()))
+        self._channel = grpc.insecure_channel(self.address, options=list(opts.items()))
+        self._rpc = {name: self._channel.unary_unary(SERVICE + name, request_serializer=req.SerializeToString,
+                                                     response_deserializer=rep.FromString)
+                     for name, (req, rep) in _METHODS.items()}
+        self._md = (("authorization", f"Bearer {token}"),) if token else None
+        self._closed = False
+
+    def describe(self) -> str:
+        return f"grpc://{self.address}"
+
+    def _call(self, method, request, timeout_s: float):
+        if self._closed:
+            raise errors.ServerUnavailableError("the client is closed")
+        try:
+            return method(request, timeout=timeout_s, metadata=self._md)
+        except grpc.RpcError as e:
+            raise error_from_rpc(e) from None
+
+    def get_metadata(self, timeout_s: float) -> pb.Metadata:
+        return self._call(self._rpc["GetMetadata"], pb.Empty(), timeout_s)
+
+    def create_session(self, session_id: str, timeout_s: float) -> pb.Session:
+        return self._call(self._rpc["CreateSession"], pb.CreateSessionRequest(session_id=session_id), timeout_s)
+
+    def reset_session(self, session_id: str, timeout_s: float) -> pb.Session:
+        return self._call(self._rpc["ResetSession"], pb.SessionRequest(session_id=session_id), timeout_s)
+
+    def close_session(self, session_id: str, timeout_s: float) -> None:
+        self._call(self._rpc["CloseSession"], pb.SessionRequest(session_id=session_id), timeout_s)
+
+    def act(self, obs: pb.Observation, timeout_s: float) -> pb.ActionChunk:
+        return self._call(self._rpc["Act"], obs, timeout_s)
+
+    def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            self._channel.close()
