@@ -281,3 +281,19 @@ def test_config_validation_names_the_field():
     if not torch.cuda.is_available():
         with pytest.raises(ValueError, match="device"):
             Engine(tiny_model(0), ServerConfig(device="cuda:0"))
+
+
+def test_observe_only_extends_history_without_inference(engine):
+    md = engine.metadata
+    sid = engine.create_session().session_id
+    obs = [make_observation(md, sid, t, seed=300 + t) for t in range(5)]
+    for o in obs[:-1]:
+        r = engine.act(dataclasses.replace(o, observe_only=True))
+        assert r.actions.shape == (0, md.action_dim) and r.start_step == o.step and r.timings.batch_size == 0
+    chunk = engine.act(obs[-1])
+    # The chunk at step 4 sees the frames of steps 0..3 that were only observed: the same as acting every step.
+    np.testing.assert_allclose(chunk.actions, reference_chunk(engine, obs), atol=1e-4)
+    with pytest.raises(SessionError):  # observe-only steps keep the ordering rules (step 4 is done)
+        engine.act(dataclasses.replace(obs[-1], observe_only=True))
+    with pytest.raises(InvalidObservationError, match="observe_only"):
+        engine.act(dataclasses.replace(make_observation(md, "", 0, stateless=True), observe_only=True))

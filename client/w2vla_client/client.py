@@ -282,6 +282,8 @@ class W2VLAClient:
             # model's VLM sees the wrist (Metadata does not say): send it at the larger of the two, never smaller
             # than a size the server uses it at.
             if view in wrist and view not in main:
+                if md.vlm_views and view not in md.vlm_views:
+                    return int(md.wrist_image_size)
                 return max(int(md.wrist_image_size), int(md.image_size))
             if view in main and view not in wrist:
                 return int(md.image_size)

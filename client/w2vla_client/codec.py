@@ -75,7 +75,8 @@ def _decode_map(m, field: str) -> Dict[str, np.ndarray]:
 # ----------------------------------------------------------------------------------------------- observation
 def encode_observation(obs: Observation) -> pb.Observation:
     m = pb.Observation(session_id=obs.session_id, step=int(obs.step), timestamp=float(obs.timestamp),
-                       instruction=obs.instruction, stateless=obs.stateless)
+                       instruction=obs.instruction, stateless=obs.stateless,
+                       observe_only=obs.observe_only)
     _encode_map(obs.images, m.images)
     if obs.state is not None:
         encode_tensor(np.asarray(obs.state), m.state)
@@ -99,7 +100,7 @@ def decode_observation(m: pb.Observation) -> Observation:
         images=_decode_map(m.images, "images"), instruction=m.instruction,
         state=decode_tensor(m.state, "state") if m.HasField("state") else None, session_id=m.session_id,
         step=m.step, timestamp=m.timestamp, wrist_history=_decode_map(m.wrist_history, "wrist_history"),
-        stateless=m.stateless, rtc=rtc)
+        stateless=m.stateless, rtc=rtc, observe_only=m.observe_only)
 
 
 def observation_from_dict(d: Mapping, *, session_id: str = "", step: int = 0, timestamp: float = 0.0) -> Observation:
@@ -167,7 +168,8 @@ def encode_metadata(md: Metadata) -> pb.Metadata:
                        main_views=list(md.main_views), wrist_views=list(md.wrist_views),
                        required_views=list(md.required_views), history_len=md.history_len,
                        history_stride=md.history_stride, state_dim=md.state_dim, server_version=md.server_version,
-                       session_ttl_s=md.session_ttl_s, max_sessions=md.max_sessions)
+                       session_ttl_s=md.session_ttl_s, max_sessions=md.max_sessions,
+                       vlm_views=list(md.vlm_views))
 
 
 def decode_metadata(m: pb.Metadata) -> Metadata:
@@ -176,12 +178,13 @@ def decode_metadata(m: pb.Metadata) -> Metadata:
                     main_views=tuple(m.main_views), wrist_views=tuple(m.wrist_views),
                     required_views=tuple(m.required_views), history_len=m.history_len,
                     history_stride=m.history_stride, state_dim=m.state_dim, server_version=m.server_version,
-                    session_ttl_s=m.session_ttl_s, max_sessions=m.max_sessions)
+                    session_ttl_s=m.session_ttl_s, max_sessions=m.max_sessions,
+                    vlm_views=tuple(m.vlm_views))
 
 
 def metadata_to_dict(md: Metadata) -> dict:
     d = dict(md.__dict__)
-    for k in ("main_views", "wrist_views", "required_views"):
+    for k in ("main_views", "wrist_views", "required_views", "vlm_views"):
         d[k] = list(d[k])
     return d
 

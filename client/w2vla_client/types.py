@@ -56,6 +56,8 @@ class Observation:
     stateless: bool = False
     # Optional RTC guidance.
     rtc: Optional[RTCRequest] = None
+    # Only append the wrist frame(s) to the session history (step advances, no inference, empty chunk back).
+    observe_only: bool = False
 
 
 @dataclass(frozen=True)
@@ -110,6 +112,8 @@ class Metadata:
     server_version: str = ""
     session_ttl_s: float = 0.0
     max_sessions: int = 0
+    # Views the VLM sees (empty from servers that predate the field).
+    vlm_views: Tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)

@@ -249,7 +249,7 @@ class Engine:
             main_views=tuple(mc.main_views), wrist_views=tuple(mc.wrist_views),
             required_views=self.preprocessor.required_views, history_len=mc.history_len,
             history_stride=mc.history_stride, state_dim=ah.state_dim, server_version=server_version(),
-            session_ttl_s=cfg.session_ttl_s, max_sessions=cfg.max_sessions)
+            session_ttl_s=cfg.session_ttl_s, max_sessions=cfg.max_sessions, vlm_views=tuple(mc.vlm_views))
         self.metrics = _Metrics()
         self._cv = threading.Condition()
         self._queue: deque[_Request] = deque()
@@ -516,6 +516,8 @@ class Engine:
                 raise InvalidObservationError(f"step: expected an int >= 0, got {obs.step!r}", field="step",
                                               expected="int >= 0", got=repr(obs.step))
             prep_ms = (time.perf_counter() - t_receipt) * 1000.0
+            if getattr(obs, "observe_only", False):
+                return self._observe_only(obs, prepared, rid, sid, stateless, t_receipt, prep_ms)
             with self._cv:
                 self.check_ready()
                 if len(self._queue) + self._reserved >= self.cfg.max_queue:
@@ -549,6 +551,23 @@ class Engine:
             self._count(err)
             raise err from None
         return req.future
+
+    def _observe_only(self, obs: Observation, p: Prepared, rid: str, sid: str, stateless: bool, t_receipt: float,
+                      prep_ms: float) -> _ChunkFuture:
+        """Append the wrist frame(s) to the session history without inference; the future is already done."""
+        if stateless:
+            raise InvalidObservationError("observe_only: expected a session (it appends to the session's history), got "
+                                          "a stateless observation", field="observe_only",
+                                          expected="observe_only with a session_id", got="stateless=True")
+        adv = self.sessions.advance(sid, obs.step, p.wrist_frames, rtc_prev_start=None,
+                                    recreate=self.cfg.recreate_sessions)
+        total_ms = (time.perf_counter() - t_receipt) * 1000.0
+        fut = _ChunkFuture(rid, sid)
+        fut.set_result(ActionChunk(actions=np.zeros((0, self.action_dim), np.float32), start_step=int(obs.step),
+                                   timings=StageTimings(preprocess_ms=prep_ms, total_ms=total_ms, batch_size=0),
+                                   server_time=time.time(), session_id=sid, request_id=rid,
+                                   session_recreated=adv.recreated))
+        return fut
 
     def _commit(self, obs: Observation, p: Prepared, rid: str, sid: str, stateless: bool, t_receipt: float,
                 prep_ms: float) -> _Request:

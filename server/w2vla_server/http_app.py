@@ -105,7 +105,7 @@ PROTO_TYPES = frozenset({PROTO, "application/protobuf", "application/vnd.google.
 JSON_OFFLOAD_BYTES = 64 * 1024
 TIMEOUT_HEADER = "x-w2vla-timeout-s"
 _OBS_KEYS = frozenset({"images", "state", "instruction", "prompt", "step", "timestamp", "session_id", "stateless",
-                       "wrist_history", "rtc"})
+                       "wrist_history", "rtc", "observe_only"})
 _RTC_KEYS = frozenset({"delay_steps", "executed_steps", "prev_chunk_start_step", "mode", "max_guidance"})
 _TENSOR_KEYS = frozenset({"dtype", "shape", "data"})
 
@@ -231,13 +231,16 @@ def observation_from_json(d: Any, session_id: str = "") -> Observation:
     stateless = d.get("stateless", False)
     if not isinstance(stateless, bool):
         raise _bad("stateless", "true or false", _kind(stateless))
+    observe_only = d.get("observe_only", False)
+    if not isinstance(observe_only, bool):
+        raise _bad("observe_only", "true or false", _kind(observe_only))
     return Observation(
         images={_utf8(k, "images (view name)"): image_from_json(v, f"images[{k!r}]") for k, v in images.items()},
         instruction=_utf8(d.get("instruction", d.get("prompt", "")) or "", "instruction"),
         state=state_from_json(d.get("state")), session_id=sid or session_id, step=_int(d.get("step", 0), "step"),
         timestamp=float(ts),
         wrist_history={k: image_from_json(v, f"wrist_history[{k!r}]") for k, v in hist.items()},
-        stateless=stateless, rtc=rtc)
+        stateless=stateless, rtc=rtc, observe_only=observe_only)
 
 
 def parse_json(raw: bytes) -> Any:

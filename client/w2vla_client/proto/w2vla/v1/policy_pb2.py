@@ -24,7 +24,7 @@ _sym_db = _symbol_database.Default()
 
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n(w2vla_client/proto/w2vla/v1/policy.proto\x12\x08w2vla.v1\"4\n\x06Tensor\x12\r\n\x05\x64type\x18\x01 \x01(\t\x12\r\n\x05shape\x18\x02 \x03(\x03\x12\x0c\n\x04\x64\x61ta\x18\x03 \x01(\x0c\"|\n\nRTCRequest\x12\x13\n\x0b\x64\x65lay_steps\x18\x01 \x01(\x05\x12\x16\n\x0e\x65xecuted_steps\x18\x02 \x01(\x05\x12\x1d\n\x15prev_chunk_start_step\x18\x03 \x01(\x03\x12\x0c\n\x04mode\x18\x04 \x01(\t\x12\x14\n\x0cmax_guidance\x18\x05 \x01(\x02\"\xa9\x03\n\x0bObservation\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\x0c\n\x04step\x18\x02 \x01(\x03\x12\x11\n\ttimestamp\x18\x03 \x01(\x01\x12\x31\n\x06images\x18\x04 \x03(\x0b\x32!.w2vla.v1.Observation.ImagesEntry\x12\x1f\n\x05state\x18\x05 \x01(\x0b\x32\x10.w2vla.v1.Tensor\x12\x13\n\x0binstruction\x18\x06 \x01(\t\x12>\n\rwrist_history\x18\x07 \x03(\x0b\x32\'.w2vla.v1.Observation.WristHistoryEntry\x12\x11\n\tstateless\x18\x08 \x01(\x08\x12!\n\x03rtc\x18\t \x01(\x0b\x32\x14.w2vla.v1.RTCRequest\x1a?\n\x0bImagesEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\x1f\n\x05value\x18\x02 \x01(\x0b\x32\x10.w2vla.v1.Tensor:\x02\x38\x01\x1a\x45\n\x11WristHistoryEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\x1f\n\x05value\x18\x02 \x01(\x0b\x32\x10.w2vla.v1.Tensor:\x02\x38\x01\"\xd5\x01\n\x0cStageTimings\x12\x10\n\x08queue_ms\x18\x01 \x01(\x01\x12\x15\n\rpreprocess_ms\x18\x02 \x01(\x01\x12\x0e\n\x06vlm_ms\x18\x03 \x01(\x01\x12\x18\n\x10wrist_encoder_ms\x18\x04 \x01(\x01\x12\x1c\n\x14predictor_adapter_ms\x18\x05 \x01(\x01\x12\x16\n\x0e\x61\x63tion_head_ms\x18\x06 \x01(\x01\x12\x16\n\x0epostprocess_ms\x18\x07 \x01(\x01\x12\x10\n\x08total_ms\x18\x08 \x01(\x01\x12\x12\n\nbatch_size\x18\t \x01(\x05\"\xc5\x01\n\x0b\x41\x63tionChunk\x12!\n\x07\x61\x63tions\x18\x01 \x01(\x0b\x32\x10.w2vla.v1.Tensor\x12\x12\n\nstart_step\x18\x02 \x01(\x03\x12\'\n\x07timings\x18\x03 \x01(\x0b\x32\x16.w2vla.v1.StageTimings\x12\x13\n\x0bserver_time\x18\x04 \x01(\x01\x12\x12\n\nsession_id\x18\x05 \x01(\t\x12\x12\n\nrequest_id\x18\x06 \x01(\t\x12\x19\n\x11session_recreated\x18\x07 \x01(\x08\"\xd0\x02\n\x08Metadata\x12\x10\n\x08model_id\x18\x01 \x01(\t\x12\x12\n\naction_dim\x18\x02 \x01(\x05\x12\x16\n\x0e\x61\x63tion_horizon\x18\x03 \x01(\x05\x12\x12\n\ncontrol_hz\x18\x04 \x01(\x01\x12\x12\n\nimage_size\x18\x05 \x01(\x05\x12\x18\n\x10wrist_image_size\x18\x06 \x01(\x05\x12\x12\n\nmain_views\x18\x07 \x03(\t\x12\x13\n\x0bwrist_views\x18\x08 \x03(\t\x12\x16\n\x0erequired_views\x18\t \x03(\t\x12\x13\n\x0bhistory_len\x18\n \x01(\x05\x12\x16\n\x0ehistory_stride\x18\x0b \x01(\x05\x12\x11\n\tstate_dim\x18\x0c \x01(\x05\x12\x16\n\x0eserver_version\x18\r \x01(\t\x12\x15\n\rsession_ttl_s\x18\x0e \x01(\x01\x12\x14\n\x0cmax_sessions\x18\x0f \x01(\x05\"*\n\x14\x43reateSessionRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\"$\n\x0eSessionRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\"?\n\x07Session\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\x11\n\tnext_step\x18\x02 \x01(\x03\x12\r\n\x05ttl_s\x18\x03 \x01(\x01\"\x07\n\x05\x45mpty\"\x91\x01\n\x05\x45rror\x12!\n\x04\x63ode\x18\x01 \x01(\x0e\x32\x13.w2vla.v1.ErrorCode\x12\x0f\n\x07message\x18\x02 \x01(\t\x12\r\n\x05\x66ield\x18\x03 \x01(\t\x12\x10\n\x08\x65xpected\x18\x04 \x01(\t\x12\x0b\n\x03got\x18\x05 \x01(\t\x12\x12\n\nrequest_id\x18\x06 \x01(\t\x12\x12\n\nsession_id\x18\x07 \x01(\t\"d\n\x0eStreamResponse\x12&\n\x05\x63hunk\x18\x01 \x01(\x0b\x32\x15.w2vla.v1.ActionChunkH\x00\x12 \n\x05\x65rror\x18\x02 \x01(\x0b\x32\x0f.w2vla.v1.ErrorH\x00\x42\x08\n\x06result*\xc8\x01\n\tErrorCode\x12\x1a\n\x16\x45RROR_CODE_UNSPECIFIED\x10\x00\x12\x14\n\x10INVALID_ARGUMENT\x10\x01\x12\r\n\tNOT_FOUND\x10\x02\x12\x16\n\x12RESOURCE_EXHAUSTED\x10\x03\x12\x0f\n\x0bUNAVAILABLE\x10\x04\x12\x13\n\x0fUNAUTHENTICATED\x10\x05\x12\x17\n\x13\x46\x41ILED_PRECONDITION\x10\x06\x12\x0c\n\x08INTERNAL\x10\x07\x12\x15\n\x11\x44\x45\x41\x44LINE_EXCEEDED\x10\x08\x32\xf3\x02\n\rPolicyService\x12\x32\n\x0bGetMetadata\x12\x0f.w2vla.v1.Empty\x1a\x12.w2vla.v1.Metadata\x12\x42\n\rCreateSession\x12\x1e.w2vla.v1.CreateSessionRequest\x1a\x11.w2vla.v1.Session\x12;\n\x0cResetSession\x12\x18.w2vla.v1.SessionRequest\x1a\x11.w2vla.v1.Session\x12\x39\n\x0c\x43loseSession\x12\x18.w2vla.v1.SessionRequest\x1a\x0f.w2vla.v1.Empty\x12\x33\n\x03\x41\x63t\x12\x15.w2vla.v1.Observation\x1a\x15.w2vla.v1.ActionChunk\x12=\n\x06Stream\x12\x15.w2vla.v1.Observation\x1a\x18.w2vla.v1.StreamResponse(\x01\x30\x01\x62\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n(w2vla_client/proto/w2vla/v1/policy.proto\x12\x08w2vla.v1\"4\n\x06Tensor\x12\r\n\x05\x64type\x18\x01 \x01(\t\x12\r\n\x05shape\x18\x02 \x03(\x03\x12\x0c\n\x04\x64\x61ta\x18\x03 \x01(\x0c\"|\n\nRTCRequest\x12\x13\n\x0b\x64\x65lay_steps\x18\x01 \x01(\x05\x12\x16\n\x0e\x65xecuted_steps\x18\x02 \x01(\x05\x12\x1d\n\x15prev_chunk_start_step\x18\x03 \x01(\x03\x12\x0c\n\x04mode\x18\x04 \x01(\t\x12\x14\n\x0cmax_guidance\x18\x05 \x01(\x02\"\xbf\x03\n\x0bObservation\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\x0c\n\x04step\x18\x02 \x01(\x03\x12\x11\n\ttimestamp\x18\x03 \x01(\x01\x12\x31\n\x06images\x18\x04 \x03(\x0b\x32!.w2vla.v1.Observation.ImagesEntry\x12\x1f\n\x05state\x18\x05 \x01(\x0b\x32\x10.w2vla.v1.Tensor\x12\x13\n\x0binstruction\x18\x06 \x01(\t\x12>\n\rwrist_history\x18\x07 \x03(\x0b\x32\'.w2vla.v1.Observation.WristHistoryEntry\x12\x11\n\tstateless\x18\x08 \x01(\x08\x12!\n\x03rtc\x18\t \x01(\x0b\x32\x14.w2vla.v1.RTCRequest\x12\x14\n\x0cobserve_only\x18\n \x01(\x08\x1a?\n\x0bImagesEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\x1f\n\x05value\x18\x02 \x01(\x0b\x32\x10.w2vla.v1.Tensor:\x02\x38\x01\x1a\x45\n\x11WristHistoryEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\x1f\n\x05value\x18\x02 \x01(\x0b\x32\x10.w2vla.v1.Tensor:\x02\x38\x01\"\xd5\x01\n\x0cStageTimings\x12\x10\n\x08queue_ms\x18\x01 \x01(\x01\x12\x15\n\rpreprocess_ms\x18\x02 \x01(\x01\x12\x0e\n\x06vlm_ms\x18\x03 \x01(\x01\x12\x18\n\x10wrist_encoder_ms\x18\x04 \x01(\x01\x12\x1c\n\x14predictor_adapter_ms\x18\x05 \x01(\x01\x12\x16\n\x0e\x61\x63tion_head_ms\x18\x06 \x01(\x01\x12\x16\n\x0epostprocess_ms\x18\x07 \x01(\x01\x12\x10\n\x08total_ms\x18\x08 \x01(\x01\x12\x12\n\nbatch_size\x18\t \x01(\x05\"\xc5\x01\n\x0b\x41\x63tionChunk\x12!\n\x07\x61\x63tions\x18\x01 \x01(\x0b\x32\x10.w2vla.v1.Tensor\x12\x12\n\nstart_step\x18\x02 \x01(\x03\x12\'\n\x07timings\x18\x03 \x01(\x0b\x32\x16.w2vla.v1.StageTimings\x12\x13\n\x0bserver_time\x18\x04 \x01(\x01\x12\x12\n\nsession_id\x18\x05 \x01(\t\x12\x12\n\nrequest_id\x18\x06 \x01(\t\x12\x19\n\x11session_recreated\x18\x07 \x01(\x08\"\xe3\x02\n\x08Metadata\x12\x10\n\x08model_id\x18\x01 \x01(\t\x12\x12\n\naction_dim\x18\x02 \x01(\x05\x12\x16\n\x0e\x61\x63tion_horizon\x18\x03 \x01(\x05\x12\x12\n\ncontrol_hz\x18\x04 \x01(\x01\x12\x12\n\nimage_size\x18\x05 \x01(\x05\x12\x18\n\x10wrist_image_size\x18\x06 \x01(\x05\x12\x12\n\nmain_views\x18\x07 \x03(\t\x12\x13\n\x0bwrist_views\x18\x08 \x03(\t\x12\x16\n\x0erequired_views\x18\t \x03(\t\x12\x13\n\x0bhistory_len\x18\n \x01(\x05\x12\x16\n\x0ehistory_stride\x18\x0b \x01(\x05\x12\x11\n\tstate_dim\x18\x0c \x01(\x05\x12\x16\n\x0eserver_version\x18\r \x01(\t\x12\x15\n\rsession_ttl_s\x18\x0e \x01(\x01\x12\x14\n\x0cmax_sessions\x18\x0f \x01(\x05\x12\x11\n\tvlm_views\x18\x10 \x03(\t\"*\n\x14\x43reateSessionRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\"$\n\x0eSessionRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\"?\n\x07Session\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\x11\n\tnext_step\x18\x02 \x01(\x03\x12\r\n\x05ttl_s\x18\x03 \x01(\x01\"\x07\n\x05\x45mpty\"\x91\x01\n\x05\x45rror\x12!\n\x04\x63ode\x18\x01 \x01(\x0e\x32\x13.w2vla.v1.ErrorCode\x12\x0f\n\x07message\x18\x02 \x01(\t\x12\r\n\x05\x66ield\x18\x03 \x01(\t\x12\x10\n\x08\x65xpected\x18\x04 \x01(\t\x12\x0b\n\x03got\x18\x05 \x01(\t\x12\x12\n\nrequest_id\x18\x06 \x01(\t\x12\x12\n\nsession_id\x18\x07 \x01(\t\"d\n\x0eStreamResponse\x12&\n\x05\x63hunk\x18\x01 \x01(\x0b\x32\x15.w2vla.v1.ActionChunkH\x00\x12 \n\x05\x65rror\x18\x02 \x01(\x0b\x32\x0f.w2vla.v1.ErrorH\x00\x42\x08\n\x06result*\xc8\x01\n\tErrorCode\x12\x1a\n\x16\x45RROR_CODE_UNSPECIFIED\x10\x00\x12\x14\n\x10INVALID_ARGUMENT\x10\x01\x12\r\n\tNOT_FOUND\x10\x02\x12\x16\n\x12RESOURCE_EXHAUSTED\x10\x03\x12\x0f\n\x0bUNAVAILABLE\x10\x04\x12\x13\n\x0fUNAUTHENTICATED\x10\x05\x12\x17\n\x13\x46\x41ILED_PRECONDITION\x10\x06\x12\x0c\n\x08INTERNAL\x10\x07\x12\x15\n\x11\x44\x45\x41\x44LINE_EXCEEDED\x10\x08\x32\xf3\x02\n\rPolicyService\x12\x32\n\x0bGetMetadata\x12\x0f.w2vla.v1.Empty\x1a\x12.w2vla.v1.Metadata\x12\x42\n\rCreateSession\x12\x1e.w2vla.v1.CreateSessionRequest\x1a\x11.w2vla.v1.Session\x12;\n\x0cResetSession\x12\x18.w2vla.v1.SessionRequest\x1a\x11.w2vla.v1.Session\x12\x39\n\x0c\x43loseSession\x12\x18.w2vla.v1.SessionRequest\x1a\x0f.w2vla.v1.Empty\x12\x33\n\x03\x41\x63t\x12\x15.w2vla.v1.Observation\x1a\x15.w2vla.v1.ActionChunk\x12=\n\x06Stream\x12\x15.w2vla.v1.Observation\x1a\x18.w2vla.v1.StreamResponse(\x01\x30\x01\x62\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -35,36 +35,36 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_OBSERVATION_IMAGESENTRY']._serialized_options = b'8\001'
   _globals['_OBSERVATION_WRISTHISTORYENTRY']._loaded_options = None
   _globals['_OBSERVATION_WRISTHISTORYENTRY']._serialized_options = b'8\001'
-  _globals['_ERRORCODE']._serialized_start=1824
-  _globals['_ERRORCODE']._serialized_end=2024
+  _globals['_ERRORCODE']._serialized_start=1865
+  _globals['_ERRORCODE']._serialized_end=2065
   _globals['_TENSOR']._serialized_start=54
   _globals['_TENSOR']._serialized_end=106
   _globals['_RTCREQUEST']._serialized_start=108
   _globals['_RTCREQUEST']._serialized_end=232
   _globals['_OBSERVATION']._serialized_start=235
-  _globals['_OBSERVATION']._serialized_end=660
-  _globals['_OBSERVATION_IMAGESENTRY']._serialized_start=526
-  _globals['_OBSERVATION_IMAGESENTRY']._serialized_end=589
-  _globals['_OBSERVATION_WRISTHISTORYENTRY']._serialized_start=591
-  _globals['_OBSERVATION_WRISTHISTORYENTRY']._serialized_end=660
-  _globals['_STAGETIMINGS']._serialized_start=663
-  _globals['_STAGETIMINGS']._serialized_end=876
-  _globals['_ACTIONCHUNK']._serialized_start=879
-  _globals['_ACTIONCHUNK']._serialized_end=1076
-  _globals['_METADATA']._serialized_start=1079
-  _globals['_METADATA']._serialized_end=1415
-  _globals['_CREATESESSIONREQUEST']._serialized_start=1417
-  _globals['_CREATESESSIONREQUEST']._serialized_end=1459
-  _globals['_SESSIONREQUEST']._serialized_start=1461
-  _globals['_SESSIONREQUEST']._serialized_end=1497
-  _globals['_SESSION']._serialized_start=1499
-  _globals['_SESSION']._serialized_end=1562
-  _globals['_EMPTY']._serialized_start=1564
-  _globals['_EMPTY']._serialized_end=1571
-  _globals['_ERROR']._serialized_start=1574
-  _globals['_ERROR']._serialized_end=1719
-  _globals['_STREAMRESPONSE']._serialized_start=1721
-  _globals['_STREAMRESPONSE']._serialized_end=1821
-  _globals['_POLICYSERVICE']._serialized_start=2027
-  _globals['_POLICYSERVICE']._serialized_end=2398
+  _globals['_OBSERVATION']._serialized_end=682
+  _globals['_OBSERVATION_IMAGESENTRY']._serialized_start=548
+  _globals['_OBSERVATION_IMAGESENTRY']._serialized_end=611
+  _globals['_OBSERVATION_WRISTHISTORYENTRY']._serialized_start=613
+  _globals['_OBSERVATION_WRISTHISTORYENTRY']._serialized_end=682
+  _globals['_STAGETIMINGS']._serialized_start=685
+  _globals['_STAGETIMINGS']._serialized_end=898
+  _globals['_ACTIONCHUNK']._serialized_start=901
+  _globals['_ACTIONCHUNK']._serialized_end=1098
+  _globals['_METADATA']._serialized_start=1101
+  _globals['_METADATA']._serialized_end=1456
+  _globals['_CREATESESSIONREQUEST']._serialized_start=1458
+  _globals['_CREATESESSIONREQUEST']._serialized_end=1500
+  _globals['_SESSIONREQUEST']._serialized_start=1502
+  _globals['_SESSIONREQUEST']._serialized_end=1538
+  _globals['_SESSION']._serialized_start=1540
+  _globals['_SESSION']._serialized_end=1603
+  _globals['_EMPTY']._serialized_start=1605
+  _globals['_EMPTY']._serialized_end=1612
+  _globals['_ERROR']._serialized_start=1615
+  _globals['_ERROR']._serialized_end=1760
+  _globals['_STREAMRESPONSE']._serialized_start=1762
+  _globals['_STREAMRESPONSE']._serialized_end=1862
+  _globals['_POLICYSERVICE']._serialized_start=2068
+  _globals['_POLICYSERVICE']._serialized_end=2439
 # @@protoc_insertion_point(module_scope)

@@ -53,7 +53,7 @@ class RTCRequest(_message.Message):
     def __init__(self, delay_steps: _Optional[int] = ..., executed_steps: _Optional[int] = ..., prev_chunk_start_step: _Optional[int] = ..., mode: _Optional[str] = ..., max_guidance: _Optional[float] = ...) -> None: ...
 
 class Observation(_message.Message):
-    __slots__ = ("session_id", "step", "timestamp", "images", "state", "instruction", "wrist_history", "stateless", "rtc")
+    __slots__ = ("session_id", "step", "timestamp", "images", "state", "instruction", "wrist_history", "stateless", "rtc", "observe_only")
     class ImagesEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -77,6 +77,7 @@ class Observation(_message.Message):
     WRIST_HISTORY_FIELD_NUMBER: _ClassVar[int]
     STATELESS_FIELD_NUMBER: _ClassVar[int]
     RTC_FIELD_NUMBER: _ClassVar[int]
+    OBSERVE_ONLY_FIELD_NUMBER: _ClassVar[int]
     session_id: str
     step: int
     timestamp: float
@@ -86,7 +87,8 @@ class Observation(_message.Message):
     wrist_history: _containers.MessageMap[str, Tensor]
     stateless: bool
     rtc: RTCRequest
-    def __init__(self, session_id: _Optional[str] = ..., step: _Optional[int] = ..., timestamp: _Optional[float] = ..., images: _Optional[_Mapping[str, Tensor]] = ..., state: _Optional[_Union[Tensor, _Mapping]] = ..., instruction: _Optional[str] = ..., wrist_history: _Optional[_Mapping[str, Tensor]] = ..., stateless: _Optional[bool] = ..., rtc: _Optional[_Union[RTCRequest, _Mapping]] = ...) -> None: ...
+    observe_only: bool
+    def __init__(self, session_id: _Optional[str] = ..., step: _Optional[int] = ..., timestamp: _Optional[float] = ..., images: _Optional[_Mapping[str, Tensor]] = ..., state: _Optional[_Union[Tensor, _Mapping]] = ..., instruction: _Optional[str] = ..., wrist_history: _Optional[_Mapping[str, Tensor]] = ..., stateless: _Optional[bool] = ..., rtc: _Optional[_Union[RTCRequest, _Mapping]] = ..., observe_only: _Optional[bool] = ...) -> None: ...
 
 class StageTimings(_message.Message):
     __slots__ = ("queue_ms", "preprocess_ms", "vlm_ms", "wrist_encoder_ms", "predictor_adapter_ms", "action_head_ms", "postprocess_ms", "total_ms", "batch_size")
@@ -129,7 +131,7 @@ class ActionChunk(_message.Message):
     def __init__(self, actions: _Optional[_Union[Tensor, _Mapping]] = ..., start_step: _Optional[int] = ..., timings: _Optional[_Union[StageTimings, _Mapping]] = ..., server_time: _Optional[float] = ..., session_id: _Optional[str] = ..., request_id: _Optional[str] = ..., session_recreated: _Optional[bool] = ...) -> None: ...
 
 class Metadata(_message.Message):
-    __slots__ = ("model_id", "action_dim", "action_horizon", "control_hz", "image_size", "wrist_image_size", "main_views", "wrist_views", "required_views", "history_len", "history_stride", "state_dim", "server_version", "session_ttl_s", "max_sessions")
+    __slots__ = ("model_id", "action_dim", "action_horizon", "control_hz", "image_size", "wrist_image_size", "main_views", "wrist_views", "required_views", "history_len", "history_stride", "state_dim", "server_version", "session_ttl_s", "max_sessions", "vlm_views")
     MODEL_ID_FIELD_NUMBER: _ClassVar[int]
     ACTION_DIM_FIELD_NUMBER: _ClassVar[int]
     ACTION_HORIZON_FIELD_NUMBER: _ClassVar[int]
@@ -145,6 +147,7 @@ class Metadata(_message.Message):
     SERVER_VERSION_FIELD_NUMBER: _ClassVar[int]
     SESSION_TTL_S_FIELD_NUMBER: _ClassVar[int]
     MAX_SESSIONS_FIELD_NUMBER: _ClassVar[int]
+    VLM_VIEWS_FIELD_NUMBER: _ClassVar[int]
     model_id: str
     action_dim: int
     action_horizon: int
@@ -160,7 +163,8 @@ class Metadata(_message.Message):
     server_version: str
     session_ttl_s: float
     max_sessions: int
-    def __init__(self, model_id: _Optional[str] = ..., action_dim: _Optional[int] = ..., action_horizon: _Optional[int] = ..., control_hz: _Optional[float] = ..., image_size: _Optional[int] = ..., wrist_image_size: _Optional[int] = ..., main_views: _Optional[_Iterable[str]] = ..., wrist_views: _Optional[_Iterable[str]] = ..., required_views: _Optional[_Iterable[str]] = ..., history_len: _Optional[int] = ..., history_stride: _Optional[int] = ..., state_dim: _Optional[int] = ..., server_version: _Optional[str] = ..., session_ttl_s: _Optional[float] = ..., max_sessions: _Optional[int] = ...) -> None: ...
+    vlm_views: _containers.RepeatedScalarFieldContainer[str]
+    def __init__(self, model_id: _Optional[str] = ..., action_dim: _Optional[int] = ..., action_horizon: _Optional[int] = ..., control_hz: _Optional[float] = ..., image_size: _Optional[int] = ..., wrist_image_size: _Optional[int] = ..., main_views: _Optional[_Iterable[str]] = ..., wrist_views: _Optional[_Iterable[str]] = ..., required_views: _Optional[_Iterable[str]] = ..., history_len: _Optional[int] = ..., history_stride: _Optional[int] = ..., state_dim: _Optional[int] = ..., server_version: _Optional[str] = ..., session_ttl_s: _Optional[float] = ..., max_sessions: _Optional[int] = ..., vlm_views: _Optional[_Iterable[str]] = ...) -> None: ...
 
 class CreateSessionRequest(_message.Message):
     __slots__ = ("session_id",)
