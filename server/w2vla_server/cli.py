@@ -226,6 +226,16 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--rtc-max-guidance", type=float, default=d.rtc_max_guidance, help="RTC beta default (5)")
     e.add_argument("--rtc-schedule", choices=RTC_SCHEDULES, default=d.rtc_schedule, help="RTC soft mask (exp)")
     e.add_argument("--drain-timeout-s", type=float, default=d.drain_timeout_s, help="shutdown drain limit (10)")
+    r = ap.add_argument_group("Ray Serve scale-out (pip install 'ray[serve]==2.61.0'; docs/deployment.md)")
+    r.add_argument("--ray", action="store_true", help="serve N replicas on Ray Serve, sessions sticky to a replica")
+    r.add_argument("--replicas", type=int, default=1, help="--ray: replicas, one model each (default 1)")
+    r.add_argument("--min-replicas", type=int, help="--ray: autoscaling lower bound (default: --replicas)")
+    r.add_argument("--max-replicas", type=int, help="--ray: autoscaling upper bound (default: --replicas)")
+    r.add_argument("--num-gpus-per-replica", type=float, default=0.0, help="--ray: GPUs per replica (default 0)")
+    r.add_argument("--num-cpus-per-replica", type=float, default=1.0, help="--ray: CPUs per replica (default 1)")
+    r.add_argument("--ray-address", help="--ray: join this Ray cluster (default: start a local one)")
+    r.add_argument("--no-recreate-on-failover", action="store_true",
+                   help="--ray: a lost session answers NOT_FOUND instead of restarting it (session_recreated)")
     ap.add_argument("--log-level", default="INFO", help="DEBUG logs one line per request")
     return ap
 
@@ -271,6 +281,13 @@ def main(argv: list[str] | None = None) -> int:
     if not cfg.enabled_transports():
         print("w2vla-serve: every transport is switched off; nothing to serve", file=sys.stderr)
         return 2
+    if args.ray:
+        try:
+            from w2vla_server.ray_serve import serve_from_cli
+        except ImportError as e:
+            print(f"w2vla-serve --ray: {e}", file=sys.stderr)
+            return 2
+        return serve_from_cli(args, cfg)
     stop = threading.Event()
 
     def on_signal(signum: int, _frame: object) -> None:
