@@ -28,6 +28,13 @@ honoured at once and forgotten over a few requests (LeRobot's RTC tracker is a r
 Interpolation is linear per dimension, except `step_dims` (grippers): those hold each action for its whole step
 and switch to the new chunk at once, never ramp. When the current chunk has run out and no newer one has come
 (starvation), the last action is held, or `safe_action` is sent, and it is counted.
+
+Time comes from an injected clock (`clock=`): an object with `now()` and `sleep_until(t, stop)`. The default,
+`WallClock`, is `time.monotonic`. `SimClock` is a simulated clock for simulators slower (or faster) than real
+time: its time moves only when the simulation loop calls `advance()`, and `advance()` returns only once the
+controller's request thread has finished reacting to the new time (taken its observation, made its request) and
+sleeps again, so every delay is measured and compensated in simulated time, whatever the wall time it cost.
+(`w2vla_sim.eval` uses it and maps the server's wall-time latency onto simulated time; see that module.)
 """
 
 from __future__ import annotations
@@ -233,6 +240,143 @@ class ControllerStats:
         return d
 
 
+# ----------------------------------------------------------------------------------------------- clocks
+class Clock(Protocol):
+    """What the controller reads time from and sleeps on (seconds; monotonic)."""
+
+    def now(self) -> float: ...
+
+    def sleep_until(self, t: float, stop: Optional[threading.Event] = None) -> bool:
+        """Return once time `t` has come (at once if it has); True if `stop` was set instead (or meanwhile)."""
+        ...
+
+
+class WallClock:
+    """Real time: `now()` is `time.monotonic()` (or the given function); `sleep_until` waits on `stop`."""
+
+    def __init__(self, now: Callable[[], float] = time.monotonic, sleep: Callable[[float], Any] = time.sleep) -> None:
+        self._now = now
+        self.sleep = sleep
+
+    def now(self) -> float:
+        return self._now()
+
+    def sleep_until(self, t: float, stop: Optional[threading.Event] = None) -> bool:
+        rem = t - self._now()
+        if rem > 0:
+            if stop is not None:
+                return stop.wait(rem)
+            self.sleep(rem)
+        return bool(stop is not None and stop.is_set())
+
+
+class SimClock:
+    """Simulated time for a lockstep simulation: `now() = tick / hz`, and time moves only in `advance()`.
+
+        >>> clock = SimClock(hz=80.0)
+        >>> clock.now(), clock.advance(4), clock.now()
+        (0.0, None, 0.05)
+
+    Threads that follow it (the controller attaches its request thread: `attach(thread)`) sleep in
+    `sleep_until(t)` until the simulation has advanced to `t`. `advance()` (and `wait_idle()`) returns only once
+    every attached, live thread is asleep again with a deadline still ahead, so the simulation's next step sees
+    everything those threads did in reaction to the new time (an observation taken, a request sent and its reply
+    handled), however long that took in wall time. Sleeping threads poll `stop` every `poll_s` wall seconds (an
+    `Event` cannot notify this clock's condition); `close()` wakes every sleeper for good (`sleep_until` -> True).
+    `wait_idle` raises `TimeoutError` after `idle_timeout_s` wall seconds (None: wait for ever).
+    """
+
+    def __init__(self, hz: float, start_tick: int = 0, *, idle_timeout_s: Optional[float] = 300.0,
+                 poll_s: float = 0.02) -> None:
+        if not hz > 0:
+            raise ValueError(f"hz: expected > 0, got {hz}")
+        self.hz = float(hz)
+        self._tick = int(start_tick)
+        self.idle_timeout_s = idle_timeout_s
+        self.poll_s = float(poll_s)
+        self._cv = threading.Condition()
+        self._threads: list = []
+        self._asleep: Dict[threading.Thread, float] = {}  # thread -> the time it sleeps until
+        self._closed = False
+
+    @property
+    def tick(self) -> int:
+        return self._tick
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def now(self) -> float:
+        return self._tick / self.hz
+
+    def attach(self, thread: threading.Thread) -> None:
+        """Make `advance()` wait for `thread` (until it ends) each tick."""
+        with self._cv:
+            if thread not in self._threads:
+                self._threads.append(thread)
+            self._cv.notify_all()
+
+    def sleep_until(self, t: float, stop: Optional[threading.Event] = None) -> bool:
+        me = threading.current_thread()
+        with self._cv:
+            try:
+                while True:
+                    if self._closed or (stop is not None and stop.is_set()):
+                        return True
+                    if self._tick / self.hz >= t - 1e-9:
+                        return False
+                    if self._asleep.get(me) != t:
+                        self._asleep[me] = t
+                        self._cv.notify_all()
+                    self._cv.wait(self.poll_s)
+            finally:
+                if self._asleep.pop(me, None) is not None:
+                    self._cv.notify_all()
+
+    def _busy(self) -> list:
+        now = self._tick / self.hz
+        self._threads = [th for th in self._threads if th.is_alive()]
+        return [th for th in self._threads if not self._asleep.get(th, -math.inf) > now + 1e-9]
+
+    def wait_idle(self, timeout_s: Optional[float] = None) -> None:
+        """Block until every attached live thread sleeps with a deadline after now (or the clock is closed)."""
+        limit = self.idle_timeout_s if timeout_s is None else timeout_s
+        end = None if limit is None else time.monotonic() + limit
+        with self._cv:
+            while not self._closed:
+                busy = self._busy()
+                if not busy:
+                    return
+                if end is not None and time.monotonic() > end:
+                    raise TimeoutError(f"SimClock: thread(s) {[th.name for th in busy]} still busy at tick "
+                                       f"{self._tick} after {limit} s")
+                self._cv.wait(self.poll_s)
+
+    def advance(self, ticks: int = 1) -> None:
+        """Move time `ticks` ticks on, wake the sleepers that are due, and wait until they sleep again."""
+        if ticks < 0:
+            raise ValueError(f"ticks: expected >= 0, got {ticks}")
+        with self._cv:
+            self._tick += int(ticks)
+            self._cv.notify_all()
+        self.wait_idle()
+
+    def close(self) -> None:
+        """Wake every sleeper for good (their `sleep_until` returns True) and stop waiting for anyone."""
+        with self._cv:
+            self._closed = True
+            self._cv.notify_all()
+
+
+def _as_clock(clock: Union[Clock, Callable[[], float]], sleep: Callable[[float], Any]) -> Any:
+    if hasattr(clock, "now") and hasattr(clock, "sleep_until"):
+        return clock
+    if callable(clock):
+        return WallClock(clock, sleep)
+    raise TypeError(f"clock: expected an object with now() and sleep_until(t, stop), or a function, got {clock!r}")
+
+
 # ----------------------------------------------------------------------------------------------- the controller
 class RealtimeController:
     """Plays a policy's chunks at the control rate without ever blocking the control loop on the network.
@@ -260,7 +404,9 @@ class RealtimeController:
         rtc_mode / rtc_max_guidance: passed through in `RTCRequest`.
         spin_s: the push loop busy-waits the last `spin_s` seconds before each tick (less jitter, more CPU).
         retry_backoff_s: (first, max) wait after a failed request before the next one.
-        clock / sleep: monotonic clock and sleep (seconds); `action_at(t)` takes times from this clock.
+        clock: where time comes from: a `Clock` (an object with `now()` and `sleep_until(t, stop)`: `WallClock`
+            (default), `SimClock` for lockstep simulation) or, as before, a function returning monotonic seconds
+            (then `sleep` is the push loop's sleep). `action_at(t)` takes times from this clock.
     """
 
     def __init__(self, policy: Policy, control_hz: float = 500.0,
@@ -273,7 +419,8 @@ class RealtimeController:
                  delay_decay: float = 0.85, initial_delay_s: float = 0.1, request_margin_s: float = 0.05,
                  rtc_mode: str = "vjp", rtc_max_guidance: float = 0.0, spin_s: float = 0.0,
                  retry_backoff_s: Tuple[float, float] = (0.02, 1.0), stats_window: int = 10000,
-                 clock: Callable[[], float] = time.monotonic, sleep: Callable[[float], Any] = time.sleep) -> None:
+                 clock: Union[Clock, Callable[[], float], None] = None,
+                 sleep: Callable[[float], Any] = time.sleep) -> None:
         if blend not in BLEND_MODES:
             raise ValueError(f"blend: expected one of {BLEND_MODES}, got {blend!r}")
         if control_hz <= 0:
@@ -308,8 +455,9 @@ class RealtimeController:
         self.rtc_max_guidance = float(rtc_max_guidance)
         self.spin_s = float(spin_s)
         self.retry_backoff_s = (float(retry_backoff_s[0]), float(retry_backoff_s[1]))
-        self.clock = clock
-        self.sleep = sleep
+        self._clock = _as_clock(time.monotonic if clock is None else clock, sleep)
+        self.clock: Callable[[], float] = self._clock.now
+        self.sleep = getattr(self._clock, "sleep", None) or sleep
         self.delays = DelayEstimator(delay_window, delay_decay, initial_delay_s)
 
         self._lock = threading.Lock()
@@ -377,10 +525,15 @@ class RealtimeController:
         self._request_thread = threading.Thread(target=self._request_loop, args=(stop,), name="w2vla-requests",
                                                 daemon=True)
         self._request_thread.start()
+        attach = getattr(self._clock, "attach", None)  # a SimClock waits for the request thread each tick
+        if attach is not None:
+            attach(self._request_thread)
         if self.send_action is not None:
             self._control_thread = threading.Thread(target=self._control_loop, args=(stop,), name="w2vla-control",
                                                     daemon=True)
             self._control_thread.start()
+            if attach is not None:
+                attach(self._control_thread)
         if wait and not self.wait_for_first_chunk(timeout_s):
             err = self._last_error or "no reply yet"
             self.stop()
@@ -532,6 +685,7 @@ class RealtimeController:
                 return
         period = 1.0 / self.control_hz
         clock, sleep, spin, send = self.clock, self.sleep, self.spin_s, self.send_action
+        wall = isinstance(self._clock, WallClock)
         assert send is not None
         t_next = clock()
         i = 0
@@ -539,7 +693,10 @@ class RealtimeController:
         try:
             while not stop.is_set():
                 t_next += period
-                while True:
+                if not wall:  # a simulated clock: sleep on it (no spinning; time only moves when it is advanced)
+                    if self._clock.sleep_until(t_next, stop):
+                        return
+                while wall:
                     rem = t_next - clock()
                     if rem <= 0.0:
                         break
@@ -576,7 +733,7 @@ class RealtimeController:
         d = int(math.ceil(est * self.policy_hz - 1e-9))
         d_f = (est + self.request_margin_s) * self.policy_hz
         # The next chunk must arrive, and its crossfade end, by the last action of this one.
-        s_safe = int(math.floor((latest.horizon - 1) - d_f - self.crossfade_steps))
+        s_safe = int(math.floor((latest.horizon - 1) - d_f - self.crossfade_steps + 1e-9))  # float noise: not a step
         s = s_safe if self.execution_steps is None else min(int(self.execution_steps), s_safe)
         s = max(s, self.min_execution_steps)
         assert self._t_origin is not None
@@ -602,8 +759,7 @@ class RealtimeController:
                 self._t_origin = self.clock()  # the grid starts at the first observation
             else:
                 k, d = self._plan(prev)
-                wait = self._grid_t(k) - self.clock()
-                if wait > 0 and stop.wait(wait):
+                if self._clock.sleep_until(self._grid_t(k), stop):
                     return
             try:
                 # The chunk is placed at the time the observation was really taken (the thread may wake late),
@@ -640,7 +796,7 @@ class RealtimeController:
                     log.warning("request failed (%s); retrying in %.2f s", self._last_error, backoff)
                 else:
                     log.exception("request failed; retrying in %.2f s", backoff)
-                if stop.wait(backoff):
+                if self._clock.sleep_until(self.clock() + backoff, stop):
                     return
                 backoff = min(backoff * 2.0, self.retry_backoff_s[1])
                 continue
