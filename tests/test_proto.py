@@ -25,6 +25,24 @@ def test_stubs_are_fresh():
     assert out.returncode == 0, out.stderr
 
 
+def test_the_check_catches_a_contract_change(tmp_path):
+    # The check compares the wire contract (descriptor, methods, classes), so it must see a renamed field.
+    pytest.importorskip("grpc_tools")
+    import importlib.util
+    import shutil
+
+    spec = importlib.util.spec_from_file_location("w2vla_proto_generate", ROOT / "proto" / "generate.py")
+    gen = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(gen)
+    fresh = gen.generate(tmp_path / "fresh")
+    assert gen.differences(fresh, STUBS) == []
+    edited = tmp_path / "edited"
+    shutil.copytree(STUBS, edited)
+    pb2 = edited / "policy_pb2.py"
+    pb2.write_text(pb2.read_text().replace("observe_only", "observe_onlx"))
+    assert any("descriptor" in d for d in gen.differences(fresh, edited))
+
+
 def test_client_floors_match_the_stamped_versions():
     pb2 = (STUBS / "policy_pb2.py").read_text()
     major, minor, patch = re.search(r"Domain\.PUBLIC,\s*(\d+),\s*(\d+),\s*(\d+),", pb2).groups()

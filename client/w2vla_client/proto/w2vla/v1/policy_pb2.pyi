@@ -88,7 +88,7 @@ class Observation(_message.Message):
     stateless: bool
     rtc: RTCRequest
     observe_only: bool
-    def __init__(self, session_id: _Optional[str] = ..., step: _Optional[int] = ..., timestamp: _Optional[float] = ..., images: _Optional[_Mapping[str, Tensor]] = ..., state: _Optional[_Union[Tensor, _Mapping]] = ..., instruction: _Optional[str] = ..., wrist_history: _Optional[_Mapping[str, Tensor]] = ..., stateless: _Optional[bool] = ..., rtc: _Optional[_Union[RTCRequest, _Mapping]] = ..., observe_only: _Optional[bool] = ...) -> None: ...
+    def __init__(self, session_id: _Optional[str] = ..., step: _Optional[int] = ..., timestamp: _Optional[float] = ..., images: _Optional[_Mapping[str, Tensor]] = ..., state: _Optional[_Union[Tensor, _Mapping]] = ..., instruction: _Optional[str] = ..., wrist_history: _Optional[_Mapping[str, Tensor]] = ..., stateless: bool = ..., rtc: _Optional[_Union[RTCRequest, _Mapping]] = ..., observe_only: bool = ...) -> None: ...
 
 class StageTimings(_message.Message):
     __slots__ = ("queue_ms", "preprocess_ms", "vlm_ms", "wrist_encoder_ms", "predictor_adapter_ms", "action_head_ms", "postprocess_ms", "total_ms", "batch_size")
@@ -128,7 +128,7 @@ class ActionChunk(_message.Message):
     session_id: str
     request_id: str
     session_recreated: bool
-    def __init__(self, actions: _Optional[_Union[Tensor, _Mapping]] = ..., start_step: _Optional[int] = ..., timings: _Optional[_Union[StageTimings, _Mapping]] = ..., server_time: _Optional[float] = ..., session_id: _Optional[str] = ..., request_id: _Optional[str] = ..., session_recreated: _Optional[bool] = ...) -> None: ...
+    def __init__(self, actions: _Optional[_Union[Tensor, _Mapping]] = ..., start_step: _Optional[int] = ..., timings: _Optional[_Union[StageTimings, _Mapping]] = ..., server_time: _Optional[float] = ..., session_id: _Optional[str] = ..., request_id: _Optional[str] = ..., session_recreated: bool = ...) -> None: ...
 
 class Metadata(_message.Message):
     __slots__ = ("model_id", "action_dim", "action_horizon", "control_hz", "image_size", "wrist_image_size", "main_views", "wrist_views", "required_views", "history_len", "history_stride", "state_dim", "server_version", "session_ttl_s", "max_sessions", "vlm_views")
