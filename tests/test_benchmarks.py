@@ -1,0 +1,108 @@
+"""benchmarks/latency.py runs end to end on the tiny preset (in process, gRPC, one parallel session) and its JSON
+line has the documented keys with sane values; `--device cuda` without CUDA is a clear error. No speed assertions:
+timings on a shared CPU say nothing about correctness."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "latency.py"
+
+
+def _load():
+    spec = importlib.util.spec_from_file_location("w2vla_bench_latency", SCRIPT)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # dataclasses look their module up there
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope="module")
+def latency():
+    return _load()
+
+
+def _json_line(out: str) -> dict:
+    lines = [ln for ln in out.strip().splitlines() if ln.strip()]
+    assert lines, "the benchmark printed nothing"
+    return json.loads(lines[-1])
+
+
+def _positive(x) -> bool:
+    return isinstance(x, (int, float)) and math.isfinite(x) and x > 0
+
+
+def test_tiny_in_process_grpc_and_one_session(latency, capsys, tmp_path):
+    plot = tmp_path / "latency.png"
+    rc = latency.main(["--preset", "tiny", "--device", "cpu", "--chunks", "5", "--warmup", "1", "--transports", "grpc",
+                       "--sessions", "1", "--max-batch", "2", "--threads", "2", "--plot", str(plot)])
+    out = capsys.readouterr().out
+    d = _json_line(out)
+    for key in ("actions_per_s", "chunk_latency_ms", "stages", "transports", "parallel", "verified_80hz", "device",
+                "preset", "threads"):
+        assert key in d, f"JSON line lacks {key!r}: {sorted(d)}"
+    assert rc == (0 if d["verified_80hz"] else 1)
+    assert d["device"] == "cpu" and d["preset"] == "tiny" and d["threads"] == 2
+    assert _positive(d["actions_per_s"])
+    lat = d["chunk_latency_ms"]
+    assert all(_positive(lat[k]) for k in ("p50", "p90", "p99"))
+    assert lat["p50"] <= lat["p90"] <= lat["p99"]
+    # The rate is the chunk length over the p50 chunk latency.
+    assert d["actions_per_s"] == pytest.approx(d["chunk_len"] * 1000.0 / lat["p50"], rel=1e-2)
+    assert d["verified_80hz"] == (d["actions_per_s"] > 80.0)
+    stages = d["stages"]
+    model_stages = ("vlm", "wrist_encoder", "predictor_adapter", "action_head")
+    assert all(_positive(stages[s]) for s in model_stages)
+    # Every chunk's stages fit inside its wall time; the p50s do too (up to the spread of five samples).
+    assert d["stage_sum_within_total"] is True
+    assert sum(stages[s] for s in model_stages) <= lat["p99"]
+    g = d["transports"]["grpc"]
+    assert "skipped" not in g, g
+    rt = g["round_trip_ms"]
+    assert all(_positive(rt[k]) for k in ("p50", "p90", "p99"))
+    assert math.isfinite(g["overhead_ms"]) and g["overhead_ms"] < rt["p50"]
+    par = d["parallel"]
+    assert par["transport"] == "grpc"
+    one = par["runs"]["1"]
+    assert _positive(one["chunks_per_s"]) and one["actions_per_s"] == pytest.approx(one["chunks_per_s"] * d["chunk_len"],
+                                                                                   rel=1e-2)
+    assert one["mean_batch_size"] == pytest.approx(1.0)
+    assert plot.is_file() and plot.stat().st_size > 0
+    assert "In process" in out and "grpc" in out  # the table came before the JSON line
+
+
+def test_json_only_prints_one_line(latency, capsys):
+    latency.main(["--preset", "tiny", "--device", "cpu", "--chunks", "2", "--warmup", "1", "--transports", "none",
+                  "--sessions", "none", "--plot", "none", "--json-only"])
+    out = capsys.readouterr().out
+    assert len(out.strip().splitlines()) == 1
+    d = json.loads(out)
+    assert d["transports"] == {} and d["parallel"] == {}
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the message on a machine without CUDA")
+def test_cuda_without_cuda_is_a_clear_error(latency, capsys):
+    rc = latency.main(["--device", "cuda", "--preset", "w2vla-4b", "--dtype", "bfloat16", "--compile"])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert "--device cuda" in err and "CUDA is not available" in err
+
+
+@pytest.mark.parametrize("argv", [["--transports", "grpc,carrier-pigeon"], ["--sessions", "1,x"],
+                                  ["--chunks", "0"], ["--dtype", "float8"], ["--ckpt", "a", "--preset", "tiny"]])
+def test_bad_arguments_exit_2(latency, argv):
+    with pytest.raises(SystemExit) as e:
+        latency.main(argv)
+    assert e.value.code == 2
+
+
+def test_missing_checkpoint_is_a_clear_error(latency, capsys, tmp_path):
+    assert latency.main(["--ckpt", str(tmp_path / "nope"), "--transports", "none", "--sessions", "none"]) == 2
+    assert "config.json" in capsys.readouterr().err
