@@ -1,0 +1,141 @@
+"""Closed loop through a real server and client: `w2vla-eval` / `w2vla-demo` on Meta-World with the bundled checkpoint.
+
+A real engine and gRPC transport (`w2vla_server.testing.start_server`) serve `w2vla_sim/assets/tiny/`, and
+`w2vla_sim.eval` drives `metaworld/pick-place-v3` through `W2VLAClient` and the `RealtimeController` on the
+simulated clock. Episodes are short (`max_steps` 40-60), so success is measured and reported, not asserted (the
+figure is in docs/demo.md). What is asserted: the JSON line's keys, fresh layouts only, and that every env step's
+frame reached the server exactly once and in order (the wrist history has the training spacing).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+from contextlib import redirect_stdout
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+pytest.importorskip("metaworld")
+
+from w2vla_sim import eval as ev  # noqa: E402
+from w2vla_sim.layouts import TRAIN_SEED_BASE, write_layouts  # noqa: E402
+
+ASSET = Path(__file__).resolve().parents[1] / "w2vla_sim" / "assets" / "tiny"
+needs_ckpt = pytest.mark.skipif(not (ASSET / "config.json").is_file(), reason="no bundled checkpoint")
+
+SUMMARY_KEYS = {"success_rate", "episodes", "successes", "mean_steps", "actions_per_s", "starvation",
+                "starved_ticks", "chunks", "chunk_latency_ms", "control_hz", "observe_only", "seeds", "sim_speed",
+                "failed_seeds", "success_ci95", "latency", "blend"}
+
+
+# ----------------------------------------------------------------------------------------------- layouts
+def test_fresh_layouts_skip_recorded_ones(tmp_path):
+    write_layouts(tmp_path, "metaworld/pick-place-v3", [1000, 1001, 1002], failed_seeds=[3])  # 3: a stray eval seed
+    used = ev.excluded_layouts([tmp_path])
+    assert used == {1000, 1001, 1002, 3}
+    seeds = ev.fresh_layouts(6, 0, used)
+    assert seeds == [0, 1, 2, 4, 5, 6]
+    assert all(s < TRAIN_SEED_BASE for s in seeds) and not set(seeds) & used
+    with pytest.raises(FileNotFoundError):
+        ev.excluded_layouts([tmp_path / "nothing"])
+    with pytest.raises(ValueError):
+        ev.fresh_layouts(0)
+
+
+def test_eval_layouts_are_not_demonstration_layouts():
+    """The object/goal placements of eval seeds differ from those of the train seeds the demos use."""
+    from w2vla_sim.metaworld_env import MetaWorldEnv
+
+    env = MetaWorldEnv("pick-place-v3", render=False)
+    try:
+        def layout(s):
+            env.reset(s)
+            return tuple(np.round(env.layout, 6))
+
+        train = {layout(s) for s in range(TRAIN_SEED_BASE, TRAIN_SEED_BASE + 50)}
+        fresh = [layout(s) for s in ev.fresh_layouts(20)]
+        assert len(set(fresh)) == 20 and not set(fresh) & train
+    finally:
+        env.close()
+
+
+def test_wilson_interval():
+    lo, hi = ev.wilson(90, 100)
+    assert 0.82 < lo < 0.83 and 0.94 < hi < 0.95
+    assert ev.wilson(0, 0) == (0.0, 1.0)
+
+
+# ----------------------------------------------------------------------------------------------- closed loop
+@pytest.fixture(scope="module")
+def server():
+    import torch
+    from w2vla_server.testing import start_server
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # two shared cores: one intra-op thread avoids OpenMP oversubscription stalls
+    try:
+        with start_server(ckpt=ASSET, transports=("grpc",)) as srv:
+            yield srv
+    finally:
+        torch.set_num_threads(threads)
+
+
+@needs_ckpt
+def test_closed_loop_through_server_and_client(server, tmp_path):
+    from w2vla_client import W2VLAClient
+
+    video = tmp_path / "rollout.gif"
+    cfg = ev.EvalConfig(episodes=2, max_steps=60, video=str(video), video_episodes=1, video_scale=2)
+    lines: list[str] = []
+    with W2VLAClient(server.grpc_address, timeout_s=30.0) as client:
+        client.connect()
+        summary = ev.evaluate(client, cfg, print_fn=lines.append)
+    assert SUMMARY_KEYS <= set(summary), SUMMARY_KEYS - set(summary)
+    assert summary["episodes"] == 2 and 0.0 <= summary["success_rate"] <= 1.0
+    assert summary["seeds"] == [0, 1] and summary["control_hz"] == 80.0
+    assert summary["chunks"] >= 2 and summary["actions_per_s"] > 0
+    assert summary["observe_only"] > 0  # frames between requests went to the history without inference
+    assert summary["request_errors"] == 0
+    assert len([s for s in lines if s.startswith("episode")]) == 2
+    assert video.is_file() and video.stat().st_size > 0
+    print("closed loop (2 episodes, <= 60 steps):", json.dumps({k: summary[k] for k in sorted(SUMMARY_KEYS)}))
+
+
+@needs_ckpt
+def test_every_frame_reaches_the_server_once_in_order(server):
+    """client.step counts the observations the server accepted: one per env step (request or observe_only)."""
+    from w2vla_client import W2VLAClient
+    from w2vla_sim.envs import make_env
+
+    cfg = ev.EvalConfig(episodes=1, max_steps=30)
+    env = make_env(cfg.env, size=64, max_episode_steps=30)
+    try:
+        with W2VLAClient(server.grpc_address, timeout_s=30.0) as client:
+            client.connect()
+            res, lats, server_ms = ev.run_episode(env, client, seed=5, cfg=cfg)
+            # steps 0 .. steps-1, each exactly once (the server rejects a step out of order)
+            assert client.step == res.frames_sent == res.steps
+    finally:
+        env.close()
+    # every request took one tick's frame (a reply still in flight when the episode ended is not a chunk received)
+    assert res.duplicates == 0 and len(lats) >= 2 and len(lats) - 1 <= res.chunks <= len(lats)
+    assert res.observe_only == res.steps - len(lats)
+    assert len(server_ms) == len(lats) and all(m > 0 for m in server_ms)
+
+
+@needs_ckpt
+def test_cli_prints_episode_lines_then_one_json_line(server):
+    out = io.StringIO()
+    with redirect_stdout(out):
+        rc = ev.main(["--server", server.grpc_address, "--episodes", "1", "--max-steps", "25", "--seed-offset", "7",
+                      "--blend", "none"])
+    assert rc == 0
+    lines = out.getvalue().strip().splitlines()
+    doc = json.loads(lines[-1])
+    assert SUMMARY_KEYS <= set(doc) and doc["episodes"] == 1 and doc["seeds"] == [7, 7]
+    assert any(s.startswith("episode") for s in lines[:-1])

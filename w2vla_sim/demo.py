@@ -1,0 +1,110 @@
+"""``w2vla-demo``: serve the bundled checkpoint and run the closed-loop evaluation through the client over gRPC.
+
+    MUJOCO_GL=egl w2vla-demo                     # 10 fresh pick-place-v3 layouts, about 1-2 minutes on a CPU
+    MUJOCO_GL=egl w2vla-demo --episodes 100      # the reported figure (docs/demo.md)
+
+The bundled checkpoint (``w2vla_sim/assets/tiny/``, what ``w2vla-serve`` serves without ``--ckpt``) is loaded
+into a real server started in this process on ``127.0.0.1`` with a free gRPC port
+(:func:`w2vla_server.testing.start_server`, the production engine and gRPC transport), and
+:func:`w2vla_sim.eval.evaluate` drives ``metaworld/pick-place-v3`` through ``W2VLAClient`` and the
+``RealtimeController`` on the simulated clock described in :mod:`w2vla_sim.eval` (measured round trips charged
+in simulated time, starvation counted). Layouts are fresh evaluation seeds (``0..``), never a demonstration's.
+
+It prints one line per episode, then the success rate and action rate, and ends with one JSON line::
+
+    {"success_rate": 0.9, "episodes": 10, "actions_per_s": 290.5, ...}
+
+``--ckpt DIR`` demos another checkpoint; ``--server HOST:PORT`` uses a server that is already running instead.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import sys
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+DEFAULT_EPISODES = 10
+ASSETS = Path(__file__).resolve().parent / "assets"
+
+
+def bundled_checkpoint(preset: str = "tiny") -> Path:
+    """``w2vla_sim/assets/<preset>/`` (the folder ``w2vla-serve`` serves without ``--ckpt``)."""
+    d = ASSETS / preset
+    if not (d / "config.json").is_file():
+        raise FileNotFoundError(f"no bundled checkpoint at {d} (expected config.json, model.safetensors, ...); "
+                                "pass --ckpt DIR")
+    return d
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from w2vla_sim.eval import add_eval_arguments
+
+    p = argparse.ArgumentParser(prog="w2vla-demo", description="Serve the bundled W2-VLA checkpoint and evaluate "
+                                "it in closed loop on fresh Meta-World layouts over gRPC.")
+    p.add_argument("--ckpt", default=None, help="checkpoint folder (default: the bundled w2vla_sim/assets/tiny)")
+    p.add_argument("--server", default=None, help="use this running server (HOST:PORT) instead of starting one")
+    p.add_argument("--device", default="cpu", help="torch device of the in-process server (default cpu)")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch intra-op threads of the in-process server (default 1: on a small shared CPU, more "
+                        "threads than free cores stall OpenMP and multiply the latency; 0 = torch's default)")
+    add_eval_arguments(p, episodes=DEFAULT_EPISODES)
+    p.add_argument("--log-level", default="WARNING")
+    return p
+
+
+def run(args: argparse.Namespace) -> dict:
+    from w2vla_client import W2VLAClient
+
+    from w2vla_sim.eval import config_from_args, evaluate
+
+    cfg = config_from_args(args)
+    pr = None if args.quiet else (lambda s: print(s, flush=True))
+    if args.server:
+        with W2VLAClient(args.server, "grpc", timeout_s=30.0) as client:
+            client.connect()
+            return evaluate(client, cfg, print_fn=pr)
+    import torch
+    from w2vla_server.testing import start_server
+
+    if args.threads > 0:
+        torch.set_num_threads(args.threads)
+    ckpt = Path(args.ckpt) if args.ckpt else bundled_checkpoint()
+    if pr:
+        pr(f"w2vla-demo: serving {ckpt} over gRPC on 127.0.0.1 (device {args.device}, "
+           f"{torch.get_num_threads()} torch thread(s))")
+    with start_server(ckpt=ckpt, transports=("grpc",), device=args.device) as srv:
+        with W2VLAClient(srv.grpc_address, "grpc", timeout_s=30.0) as client:
+            client.connect()
+            summary = evaluate(client, cfg, print_fn=pr)
+    summary["checkpoint"] = str(ckpt)
+    summary["server"] = "in-process w2vla_server (gRPC, 127.0.0.1)"
+    summary["server_threads"] = torch.get_num_threads()
+    return summary
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=str(args.log_level).upper(), stream=sys.stderr,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        summary = run(args)
+    except (ValueError, FileNotFoundError) as e:
+        print(f"w2vla-demo: {e}", file=sys.stderr)
+        return 2
+    if not args.quiet:
+        lo, hi = summary["success_ci95"]
+        print(f"success rate {summary['success_rate']:.0%} ({summary['successes']}/{summary['episodes']} fresh "
+              f"layouts, 95% CI {lo:.0%}-{hi:.0%}); action rate {summary['actions_per_s']} actions/s "
+              f"(chunk of {summary['action_horizon']} per {summary['chunk_latency_ms']['p50']} ms round trip), "
+              f"control {summary['control_hz']:g} Hz, starved {summary['starved_ticks']} ticks", flush=True)
+    print(json.dumps(summary), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
