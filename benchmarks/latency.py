@@ -224,20 +224,10 @@ def resolve_device(name: str) -> torch.device:
 
 
 def bundled_checkpoint() -> Path | None:
-    """The checkpoint shipped under w2vla_sim/assets/ (the tiny one first), if any."""
-    try:
-        from w2vla_server.cli import bundled_checkpoint as find
-    except ImportError:  # pragma: no cover - server not installed
-        find = None
-    if find is not None:
-        found = find("tiny")
-        if found is not None:
-            return found
-    assets = REPO / "w2vla_sim" / "assets"
-    if assets.is_dir():
-        for cfg in sorted(assets.glob("*/config.json")):
-            return cfg.parent
-    return None
+    """The tiny checkpoint shipped under w2vla_sim/assets/ (what w2vla-serve serves without --ckpt), if any."""
+    from w2vla_server.cli import bundled_checkpoint as find
+
+    return find("tiny")
 
 
 def build_setup(a: argparse.Namespace, device: torch.device, notes: list[str]) -> Setup:

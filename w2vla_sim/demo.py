@@ -33,11 +33,13 @@ ASSETS = Path(__file__).resolve().parent / "assets"
 
 
 def bundled_checkpoint(preset: str = "tiny") -> Path:
-    """``w2vla_sim/assets/<preset>/`` (the folder ``w2vla-serve`` serves without ``--ckpt``)."""
-    d = ASSETS / preset
-    if not (d / "config.json").is_file():
-        raise FileNotFoundError(f"no bundled checkpoint at {d} (expected config.json, model.safetensors, ...); "
-                                "pass --ckpt DIR")
+    """``w2vla_sim/assets/<preset>/`` (the folder ``w2vla-serve`` serves without ``--ckpt``), or a clear error."""
+    from w2vla_server.cli import bundled_checkpoint as find
+
+    d = find(preset)
+    if d is None:
+        raise FileNotFoundError(f"no bundled checkpoint at {ASSETS / preset} (expected config.json, "
+                                "model.safetensors, ...); pass --ckpt DIR")
     return d
 
 
