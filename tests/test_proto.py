@@ -3,7 +3,6 @@ round-trips and rejects bad tensors with errors naming the field."""
 
 from __future__ import annotations
 
-import re
 import subprocess
 import sys
 from pathlib import Path
@@ -18,6 +17,16 @@ ROOT = Path(__file__).resolve().parent.parent
 STUBS = ROOT / "client" / "w2vla_client" / "proto" / "w2vla" / "v1"
 
 
+def _generate_module():
+    """proto/generate.py as a module (it is a script, not part of a package)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("w2vla_proto_generate", ROOT / "proto" / "generate.py")
+    gen = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(gen)
+    return gen
+
+
 def test_stubs_are_fresh():
     pytest.importorskip("grpc_tools")
     out = subprocess.run([sys.executable, str(ROOT / "proto" / "generate.py"), "--check"], capture_output=True,
@@ -28,12 +37,9 @@ def test_stubs_are_fresh():
 def test_the_check_catches_a_contract_change(tmp_path):
     # The check compares the wire contract (descriptor, methods, classes), so it must see a renamed field.
     pytest.importorskip("grpc_tools")
-    import importlib.util
     import shutil
 
-    spec = importlib.util.spec_from_file_location("w2vla_proto_generate", ROOT / "proto" / "generate.py")
-    gen = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(gen)
+    gen = _generate_module()
     fresh = gen.generate(tmp_path / "fresh")
     assert gen.differences(fresh, STUBS) == []
     edited = tmp_path / "edited"
@@ -44,9 +50,7 @@ def test_the_check_catches_a_contract_change(tmp_path):
 
 
 def test_client_floors_match_the_stamped_versions():
-    pb2 = (STUBS / "policy_pb2.py").read_text()
-    major, minor, patch = re.search(r"Domain\.PUBLIC,\s*(\d+),\s*(\d+),\s*(\d+),", pb2).groups()
-    grpc_ver = re.search(r"GRPC_GENERATED_VERSION = '([\d.]+)'", (STUBS / "policy_pb2_grpc.py").read_text()).group(1)
+    (major, minor, patch), grpc_ver = _generate_module().stamps(STUBS)  # what the stubs demand at import
     pyproject = (ROOT / "client" / "pyproject.toml").read_text()
     assert f'"protobuf>={major}.{minor}.{patch}"' in pyproject
     assert f'"grpcio>={grpc_ver}"' in pyproject
