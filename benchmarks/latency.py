@@ -172,6 +172,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--compile", action="store_true",
                     help="torch.compile the action head's velocity field (CUDA: mode reduce-overhead = CUDA graphs "
                          "of the integration step; CPU: inductor default); falls back to eager with a note")
+    ap.add_argument("--no-malloc-tuning", action="store_true",
+                    help="keep glibc's malloc thresholds (default: raise them as w2vla-serve does, "
+                         "w2vla_client.tuning; transport.md §1.3)")
     ap.add_argument("--threads", type=positive(int), default=2, help="torch.set_num_threads (default 2)")
     ap.add_argument("--omp-wait-policy", default="env", choices=("env", "passive", "active"),
                     help="OpenMP idle threads: env (leave OMP_WAIT_POLICY as it is), passive (sleep) or active "
@@ -625,7 +628,8 @@ def table(res: dict[str, Any]) -> str:
     L.append(f"W2-VLA latency benchmark: {res['source']} ({res['params_b']:.3f}B params), {res['device']}, "
              f"{res['dtype']}, {'compiled (' + comp['mode'] + ')' if comp['active'] else 'eager'}, "
              f"torch threads {res['threads']} (interop {res['interop_threads']}), OMP_WAIT_POLICY "
-             f"{os.environ.get('OMP_WAIT_POLICY', 'unset')}, load avg {res['load_avg_start']}")
+             f"{os.environ.get('OMP_WAIT_POLICY', 'unset')}, malloc {'tuned' if res['malloc_tuned'] else 'default'}, "
+             f"load avg {res['load_avg_start']}")
     if comp["requested"]:
         L.append(f"compile: {comp['note']}")
     ip = res["inprocess"]
@@ -805,6 +809,10 @@ def _main(a: argparse.Namespace) -> int:
     device = resolve_device(a.device)  # before anything heavy: --device cuda without CUDA stops here
     if a.compile and device.type != "cuda":
         notes.append("--compile on CPU: inductor without CUDA graphs (CUDA graphs need a GPU)")
+    from w2vla_client.tuning import tune_malloc
+
+    # Server and client share this process, so one call tunes both sides, as w2vla-serve and a robot would.
+    malloc = {"applied": False, "reason": "--no-malloc-tuning"} if a.no_malloc_tuning else tune_malloc()
     prev_threads = torch.get_num_threads()
     torch.set_num_threads(a.threads)
     with contextlib.suppress(RuntimeError):  # only settable before the first parallel work
@@ -879,7 +887,7 @@ def _main(a: argparse.Namespace) -> int:
                                                else (platform.processor() or platform.machine())),
         "dtype": str(setup.dtype).replace("torch.", ""), "threads": torch.get_num_threads(),
         "interop_threads": torch.get_num_interop_threads(), "cpus": os.cpu_count(), "torch": torch.__version__,
-        "compile": dataclasses.asdict(comp), "load_avg_start": la0, "target_hz": a.target_hz,
+        "compile": dataclasses.asdict(comp), "load_avg_start": la0, "target_hz": a.target_hz, "malloc": malloc,
         "chunk_len": horizon, "action_dim": md.action_dim,
         "inprocess": {"chunks": a.chunks, "warmup": a.warmup, "stages_ms": stages_pct, "stage_sum_within_total": sums_ok},
         "chunk_latency_ms": total, "rate_hz": rate, "actions_per_s": rate["p50"],
@@ -890,7 +898,8 @@ def _main(a: argparse.Namespace) -> int:
                             f"{payload_bytes(images, state) / 1000:.1f} KB"},
         "transports": {}, "parallel": {}, "notes": notes,
         "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY") or "unset (libgomp default: spin, then sleep)",
-        "malloc_tuned": bool(os.environ.get("MALLOC_MMAP_THRESHOLD_") and os.environ.get("MALLOC_TRIM_THRESHOLD_")),
+        "malloc_tuned": bool(malloc.get("applied")) or bool(os.environ.get("MALLOC_MMAP_THRESHOLD_")
+                                                            and os.environ.get("MALLOC_TRIM_THRESHOLD_")),
     }
     eng0.close(timeout=10)
     res["verified_80hz"] = bool(math.isfinite(rate["p50"]) and rate["p50"] > a.target_hz)
@@ -902,8 +911,8 @@ def _main(a: argparse.Namespace) -> int:
             notes.append(f"payload {res['payload']['desc']} is smaller than transport.md's 301 KB; "
                          "--payload-size 224 sends frames of that size (the server resizes them)")
         if not res["malloc_tuned"]:
-            notes.append("glibc malloc not tuned (transport.md §1.3: MALLOC_MMAP_THRESHOLD_=16777216 "
-                         "MALLOC_TRIM_THRESHOLD_=268435456 lower protobuf/gRPC cost)")
+            notes.append("glibc malloc not tuned (--no-malloc-tuning or not glibc; transport.md §1.3: "
+                         "MALLOC_MMAP_THRESHOLD_=16777216 MALLOC_TRIM_THRESHOLD_=268435456 lower protobuf/gRPC cost)")
         cfg1 = ServerConfig(**{**base_kw, "max_wait_ms": 0.0,
                                "openpi_view_map": tuple((f"observation/{v}", v) for v in md.required_views)
                                + (("observation/state", "state"), ("prompt", "instruction"))})

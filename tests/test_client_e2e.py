@@ -219,3 +219,50 @@ def test_rtc_request_through_the_client(srv):
         guided_err = np.abs(ch.actions[:2] - first.actions[1:3]).max()
         free_err = np.abs(free.actions[:2] - first.actions[1:3]).max()
         assert guided_err < 0.1 and guided_err < 0.2 * free_err, (guided_err, free_err)
+
+
+# ----------------------------------------------------------------------------------------------- gRPC stream path
+def test_grpc_acts_share_one_stream_and_a_typed_error_keeps_it_open(srv):
+    """The default gRPC act path is one bidirectional Stream call: successive acts reuse it, a bad observation
+    comes back as its typed error without breaking it, and the session's steps go on."""
+    md = srv.metadata
+    imgs = camera_frames(md, scale=1)
+    state = np.zeros(md.state_dim, np.float32)
+    with make_client(srv, "grpc") as c:
+        assert c.act({"images": imgs, "state": state}).start_step == 0
+        stream = c.transport._stream
+        assert stream is not None and not stream.broken
+        with pytest.raises(errors.InvalidObservationError) as e:
+            c.act({"images": imgs, "state": np.full(md.state_dim, np.nan, np.float32)})
+        assert e.value.field == "state"
+        assert c.act({"images": imgs, "state": state}).start_step == 1
+        assert c.transport._stream is stream and not stream.broken
+
+
+def test_grpc_stream_deadline_cancels_the_call_and_the_next_act_opens_a_new_one(srv):
+    md = srv.metadata
+    imgs = camera_frames(md, scale=1)
+    state = np.zeros(md.state_dim, np.float32)
+    with make_client(srv, "grpc") as c:
+        c.act({"images": imgs, "state": state})
+        first = c.transport._stream
+        t0 = time.perf_counter()
+        with pytest.raises(errors.DeadlineExceededError):
+            c.act({"images": imgs, "state": state}, timeout_s=0.001)
+        # The watchdog cancels within its poll interval, not after the server's own 30 s request timeout.
+        assert time.perf_counter() - t0 < 2.0
+        assert first.broken
+        ch = c.act({"images": imgs, "state": state})
+        assert ch.start_step in (1, 2)
+        assert c.transport._stream is not first and not c.transport._stream.broken
+
+
+def test_grpc_unary_mode_sends_act_calls(srv):
+    md = srv.metadata
+    imgs = camera_frames(md, scale=1)
+    state = np.zeros(md.state_dim, np.float32)
+    with make_client(srv, "grpc", grpc_stream=False) as c:
+        a = c.act({"images": imgs, "state": state})
+        b = c.act({"images": imgs, "state": state})
+        assert (a.start_step, b.start_step) == (0, 1)
+        assert c.transport._stream is None  # no Stream call was opened

@@ -36,13 +36,14 @@ _EXPORTS = {
     "ServerUnavailableError": "w2vla_client.errors",
     "DeadlineExceededError": "w2vla_client.errors",
     "InferenceError": "w2vla_client.errors",
+    "tune_malloc": "w2vla_client.tuning",
 }
 
 __all__ = [
     "ActionChunk", "AuthError", "ControllerStats", "DeadlineExceededError", "InferenceError", "InvalidObservationError",
     "Metadata", "Observation", "Policy", "RTCRequest", "RealtimeController", "ResourceExhaustedError",
     "ServerUnavailableError", "Session", "SessionError", "StageTimings", "StepOrderError", "W2VLAClient", "W2VLAError",
-    "__version__",
+    "__version__", "tune_malloc",
 ]
 assert set(__all__) == set(_EXPORTS) | {"__version__"}
 
@@ -60,6 +61,7 @@ if TYPE_CHECKING:  # pragma: no cover
         StepOrderError,
         W2VLAError,
     )
+    from w2vla_client.tuning import tune_malloc
     from w2vla_client.types import ActionChunk, Metadata, Observation, RTCRequest, Session, StageTimings
 
 

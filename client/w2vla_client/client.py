@@ -69,6 +69,8 @@ class W2VLAClient:
         instruction: default task instruction for observations that carry none.
         reconnect: retry unreachable-server failures with backoff; `reconnect_timeout_s` bounds the retrying of
             one call (default `timeout_s`), `backoff_s` = (first wait, longest wait).
+        grpc_stream: gRPC only: send acts over one long-lived bidirectional `Stream` call (default, the faster
+            path) or, with False, as unary `Act` calls (see `w2vla_client.transports.grpc_transport`).
         on_session_recreated: called with the chunk whenever the session had to be re-created.
     """
 
@@ -78,7 +80,7 @@ class W2VLAClient:
                  session_id: str = "", instruction: str = "", reconnect: bool = True,
                  reconnect_timeout_s: Optional[float] = None, backoff_s: Tuple[float, float] = (0.05, 1.0),
                  max_message_bytes: int = 64 << 20, grpc_options: Optional[Sequence[Tuple[str, Any]]] = None,
-                 on_session_recreated: Optional[Callable[[ActionChunk], Any]] = None,
+                 grpc_stream: bool = True, on_session_recreated: Optional[Callable[[ActionChunk], Any]] = None,
                  _transport: Optional[Transport] = None) -> None:
         if not timeout_s > 0:
             raise ValueError(f"timeout_s: expected > 0, got {timeout_s}")
@@ -93,7 +95,8 @@ class W2VLAClient:
         self._requested_sid = session_id
         self._transport = _transport if _transport is not None else make_transport(
             self.transport_name, self.host, self.port, token=token, zenoh_prefix=zenoh_prefix,
-            zenoh_connect=zenoh_connect, max_message_bytes=max_message_bytes, grpc_options=grpc_options)
+            zenoh_connect=zenoh_connect, max_message_bytes=max_message_bytes, grpc_options=grpc_options,
+            grpc_stream=grpc_stream)
         self._lock = threading.RLock()
         self._metadata: Optional[Metadata] = None
         self._session: Optional[Session] = None

@@ -14,6 +14,7 @@ outside the allow-list, a shape that does not match the byte count, or an oversi
 
 from __future__ import annotations
 
+import math
 from typing import Dict, Mapping, Optional
 
 import numpy as np
@@ -50,17 +51,21 @@ def decode_tensor(t: pb.Tensor, field: str) -> np.ndarray:
     if any(s < 0 for s in shape):
         raise errors.InvalidObservationError(f"{field}: expected a non-negative shape, got {shape}", field=field,
                                              expected="non-negative shape", got=str(shape))
-    dt = np.dtype(t.dtype)
-    n = int(np.prod(shape, dtype=np.int64)) if shape else 1
-    if n * dt.itemsize != len(t.data):
-        raise errors.InvalidObservationError(
-            f"{field}: expected {n * dt.itemsize} bytes for shape {shape} {t.dtype}, got {len(t.data)}",
-            field=field, expected=f"{n * dt.itemsize} bytes", got=f"{len(t.data)} bytes")
-    if len(t.data) > MAX_TENSOR_BYTES:
-        raise errors.InvalidObservationError(f"{field}: expected at most {MAX_TENSOR_BYTES} bytes, got {len(t.data)}",
+    # Read the bytes field once: every `t.data` access builds a new bytes object, a copy of the whole payload
+    # (about 40 us for a 224x224 image, more when glibc page-faults a fresh buffer; transport.md §1.3).
+    data = t.data
+    size = len(data)
+    if size > MAX_TENSOR_BYTES:
+        raise errors.InvalidObservationError(f"{field}: expected at most {MAX_TENSOR_BYTES} bytes, got {size}",
                                              field=field, expected=f"<= {MAX_TENSOR_BYTES} bytes",
-                                             got=f"{len(t.data)} bytes")
-    return np.frombuffer(t.data, dtype=dt).reshape(shape)
+                                             got=f"{size} bytes")
+    dt = np.dtype(t.dtype)
+    n = math.prod(shape)  # exact Python ints (np.prod costs ~15 us per call here)
+    if n * dt.itemsize != size:
+        raise errors.InvalidObservationError(
+            f"{field}: expected {n * dt.itemsize} bytes for shape {shape} {t.dtype}, got {size}",
+            field=field, expected=f"{n * dt.itemsize} bytes", got=f"{size} bytes")
+    return np.frombuffer(data, dtype=dt).reshape(shape)
 
 
 def _encode_map(d: Mapping[str, np.ndarray], out) -> None:

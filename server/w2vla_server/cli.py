@@ -236,6 +236,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--ray-address", help="--ray: join this Ray cluster (default: start a local one)")
     r.add_argument("--no-recreate-on-failover", action="store_true",
                    help="--ray: a lost session answers NOT_FOUND instead of restarting it (session_recreated)")
+    ap.add_argument("--no-malloc-tuning", action="store_true",
+                    help="keep glibc's malloc thresholds (default: raise them, w2vla_client.tuning)")
     ap.add_argument("--log-level", default="INFO", help="DEBUG logs one line per request")
     return ap
 
@@ -281,6 +283,10 @@ def main(argv: list[str] | None = None) -> int:
     if not cfg.enabled_transports():
         print("w2vla-serve: every transport is switched off; nothing to serve", file=sys.stderr)
         return 2
+    if not args.no_malloc_tuning:
+        from w2vla_client.tuning import tune_malloc
+
+        log.debug("malloc tuning: %s", tune_malloc())
     if args.ray:
         try:
             from w2vla_server.ray_serve import serve_from_cli

@@ -42,6 +42,7 @@ import asyncio
 import http
 import json
 import logging
+import math
 import re
 import threading
 import time
@@ -122,7 +123,7 @@ def unpack_array(obj: dict) -> Any:
             return BadArray(f"a numeric dtype, got {dt.str!r}")
         if not isinstance(data, bytes) or any(s < 0 for s in shape):
             return BadArray(f"raw bytes and a non-negative shape, got shape {shape}")
-        n = int(np.prod(shape, dtype=np.int64)) * dt.itemsize
+        n = math.prod(shape) * dt.itemsize  # exact Python ints; np.prod costs ~15 us per call
         if n != len(data):
             return BadArray(f"{n} bytes for shape {shape} {dt.str}, got {len(data)}")
         return np.ndarray(buffer=data, dtype=dt, shape=shape)

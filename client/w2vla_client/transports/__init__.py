@@ -103,14 +103,15 @@ def _port(p: str, host: str) -> int:
 
 def make_transport(transport: str, host: str, port: int, *, token: Optional[str] = None,
                    zenoh_prefix: str = "w2vla", zenoh_connect=None, max_message_bytes: int = 64 << 20,
-                   grpc_options=None) -> Transport:
+                   grpc_options=None, grpc_stream: bool = True) -> Transport:
     """Build a transport; its third-party module is imported here, and a missing one names the extra."""
     if transport == "grpc":
         try:
             from w2vla_client.transports.grpc_transport import GrpcTransport
         except ImportError as e:  # pragma: no cover - grpcio is a hard dependency
             raise ImportError(f"the gRPC transport needs grpcio: pip install w2vla-client ({e})") from e
-        return GrpcTransport(host, port, token=token, max_message_bytes=max_message_bytes, options=grpc_options)
+        return GrpcTransport(host, port, token=token, max_message_bytes=max_message_bytes, options=grpc_options,
+                             stream=grpc_stream)
     if transport == "http":
         from w2vla_client.transports.http_transport import HttpTransport
 

@@ -8,11 +8,21 @@ Channel options (reference/transport.md §4-5.1): message limits raised from grp
 20 s that the server permits (it allows one every 10 s), `grpc.enable_http_proxy=0` so `$http_proxy` is never used
 for a robot's LAN or loopback, and a short reconnect backoff (0.1 s up to 1 s instead of grpc's 1 s up to 120 s)
 so a restarted server is found again within a second. A call on a broken connection fails fast with UNAVAILABLE;
-`W2VLAClient` owns the retry policy. Unary, not the bidi stream: one deadline per step and nothing to restart.
+`W2VLAClient` owns the retry policy.
+
+`act` goes over the bidirectional `Stream` RPC by default (`stream=True`): one long-lived call per client, each
+observation one message, each reply a `StreamResponse` (chunk or typed error) in order. transport.md §2 measured
+it at 0.71-0.80 ms back to back against 0.86-1.14 ms for unary calls (no per-call HTTP/2 stream set-up, metadata
+and trailers). A stream has no per-message deadline, so a watchdog thread cancels the call when the step's
+deadline passes (`DeadlineExceededError`); a broken or cancelled stream is reopened on the next act. The server
+side is the same engine either way. `stream=False` sends each act as a unary `Act` call with its own deadline.
 """
 
 from __future__ import annotations
 
+import queue
+import threading
+import time
 from typing import Any, List, Optional, Sequence, Tuple
 
 import grpc
@@ -72,7 +82,7 @@ class GrpcTransport(Transport):
     name = "grpc"
 
     def __init__(self, host: str, port: int, token: Optional[str] = None, max_message_bytes: int = 64 << 20,
-                 options: Optional[Sequence[Tuple[str, Any]]] = None) -> None:
+                 options: Optional[Sequence[Tuple[str, Any]]] = None, stream: bool = True) -> None:
         self.address = f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
         opts = dict(channel_options(max_message_bytes))
         opts.update(dict(options or ()))
@@ -82,6 +92,9 @@ class GrpcTransport(Transport):
                      for name, (req, rep) in _METHODS.items()}
         self._md = (("authorization", f"Bearer {token}"),) if token else None
         self._closed = False
+        self._stream: Optional[_ActStream] = None
+        self._use_stream = bool(stream)
+        self._stream_lock = threading.Lock()
 
     def describe(self) -> str:
         return f"grpc://{self.address}"
@@ -107,9 +120,82 @@ class GrpcTransport(Transport):
         self._call(self._rpc["CloseSession"], pb.SessionRequest(session_id=session_id), timeout_s)
 
     def act(self, obs: pb.Observation, timeout_s: float) -> pb.ActionChunk:
-        return self._call(self._rpc["Act"], obs, timeout_s)
+        if not self._use_stream:
+            return self._call(self._rpc["Act"], obs, timeout_s)
+        with self._stream_lock:  # one message in flight per stream: replies then match requests
+            if self._closed:
+                raise errors.ServerUnavailableError("the client is closed")
+            if self._stream is None or self._stream.broken:
+                self._stream = _ActStream(self._channel, self._md)
+            return self._stream.act(obs, timeout_s)
 
     def close(self) -> None:
         if not self._closed:
             self._closed = True
+            with self._stream_lock:
+                if self._stream is not None:
+                    self._stream.close()
+                    self._stream = None
             self._channel.close()
+
+
+_END = object()  # ends a stream's request iterator
+
+
+class _ActStream:
+    """One bidirectional `Stream` call: `act` writes one observation and reads its reply.
+
+    grpc's sync client consumes the request iterator on its own thread, so requests go through a queue; the reply
+    is read on the caller's thread. A single watchdog thread (one per stream, asleep between steps) cancels the call
+    when a step outlives its deadline; the stream is then `broken` and the transport opens a new one.
+    """
+
+    WATCHDOG_POLL_S = 0.02  # how late past its deadline a hung step is cancelled, at most
+
+    def __init__(self, channel: grpc.Channel, md) -> None:
+        self._requests: "queue.SimpleQueue[Any]" = queue.SimpleQueue()
+        rpc = channel.stream_stream(SERVICE + "Stream", request_serializer=pb.Observation.SerializeToString,
+                                    response_deserializer=pb.StreamResponse.FromString)
+        self._call = rpc(iter(self._requests.get, _END), metadata=md)
+        self.broken = False
+        self._deadline: Optional[float] = None  # monotonic time the step in flight must finish by
+        self._expired = False
+        self._done = threading.Event()
+        self._watchdog = threading.Thread(target=self._watch, name="w2vla-grpc-stream-watchdog", daemon=True)
+        self._watchdog.start()
+
+    def _watch(self) -> None:
+        while not self._done.wait(self.WATCHDOG_POLL_S):
+            d = self._deadline
+            if d is not None and time.monotonic() > d:
+                self._expired = True
+                self._call.cancel()
+                return
+
+    def act(self, obs: pb.Observation, timeout_s: float) -> pb.ActionChunk:
+        self._deadline = time.monotonic() + float(timeout_s)
+        try:
+            self._requests.put(obs)
+            reply = next(self._call)
+        except StopIteration:
+            self.broken = True
+            raise errors.ServerUnavailableError("gRPC stream closed by the server") from None
+        except grpc.RpcError as e:
+            self.broken = True
+            if self._expired:
+                raise errors.DeadlineExceededError(f"gRPC stream step exceeded its deadline of {timeout_s:.3f} s") \
+                    from None
+            raise error_from_rpc(e) from None
+        finally:
+            self._deadline = None
+        if reply.HasField("error"):
+            from w2vla_client import codec
+
+            raise codec.decode_error(reply.error)
+        return reply.chunk
+
+    def close(self) -> None:
+        self.broken = True
+        self._done.set()
+        self._requests.put(_END)
+        self._call.cancel()
