@@ -255,6 +255,8 @@ def test_grpc_stream_deadline_cancels_the_call_and_the_next_act_opens_a_new_one(
         ch = c.act({"images": imgs, "state": state})
         assert ch.start_step in (1, 2)
         assert c.transport._stream is not first and not c.transport._stream.broken
+        first._watchdog.join(timeout=2.0)  # the broken stream was closed: its watchdog is gone
+        assert not first._watchdog.is_alive()
 
 
 def test_grpc_unary_mode_sends_act_calls(srv):

@@ -126,6 +126,8 @@ class GrpcTransport(Transport):
             if self._closed:
                 raise errors.ServerUnavailableError("the client is closed")
             if self._stream is None or self._stream.broken:
+                if self._stream is not None:
+                    self._stream.close()  # ends its request iterator and watchdog threads
                 self._stream = _ActStream(self._channel, self._md)
             return self._stream.act(obs, timeout_s)
 
@@ -146,8 +148,9 @@ class _ActStream:
     """One bidirectional `Stream` call: `act` writes one observation and reads its reply.
 
     grpc's sync client consumes the request iterator on its own thread, so requests go through a queue; the reply
-    is read on the caller's thread. A single watchdog thread (one per stream, asleep between steps) cancels the call
-    when a step outlives its deadline; the stream is then `broken` and the transport opens a new one.
+    is read on the caller's thread. A watchdog thread (one per stream; it wakes every `WATCHDOG_POLL_S`) cancels
+    the call when a step outlives its deadline; the stream is then `broken`, and the transport closes it (ending
+    both threads) and opens a new one on the next act.
     """
 
     WATCHDOG_POLL_S = 0.02  # how late past its deadline a hung step is cancelled, at most
@@ -158,7 +161,10 @@ class _ActStream:
                                     response_deserializer=pb.StreamResponse.FromString)
         self._call = rpc(iter(self._requests.get, _END), metadata=md)
         self.broken = False
-        self._deadline: Optional[float] = None  # monotonic time the step in flight must finish by
+        # (step number, monotonic time it must finish by) of the step in flight; a fresh tuple per step, so the
+        # watchdog never cancels a later step for an earlier one's deadline.
+        self._deadline: Optional[Tuple[int, float]] = None
+        self._steps = 0
         self._expired = False
         self._done = threading.Event()
         self._watchdog = threading.Thread(target=self._watch, name="w2vla-grpc-stream-watchdog", daemon=True)
@@ -167,13 +173,14 @@ class _ActStream:
     def _watch(self) -> None:
         while not self._done.wait(self.WATCHDOG_POLL_S):
             d = self._deadline
-            if d is not None and time.monotonic() > d:
+            if d is not None and time.monotonic() > d[1] and self._deadline is d:
                 self._expired = True
                 self._call.cancel()
                 return
 
     def act(self, obs: pb.Observation, timeout_s: float) -> pb.ActionChunk:
-        self._deadline = time.monotonic() + float(timeout_s)
+        self._steps += 1
+        self._deadline = (self._steps, time.monotonic() + float(timeout_s))
         try:
             self._requests.put(obs)
             reply = next(self._call)
