@@ -172,6 +172,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--compile", action="store_true",
                     help="torch.compile the action head's velocity field (CUDA: mode reduce-overhead = CUDA graphs "
                          "of the integration step; CPU: inductor default); falls back to eager with a note")
+    ap.add_argument("--no-bare", action="store_true",
+                    help="skip the bare-transport baselines (a minimal gRPC / websocket / Zenoh server that spends "
+                         "the same compute per request and replies 200 bytes: the transport's own overhead here)")
     ap.add_argument("--no-malloc-tuning", action="store_true",
                     help="keep glibc's malloc thresholds (default: raise them as w2vla-serve does, "
                          "w2vla_client.tuning; transport.md §1.3)")
@@ -523,6 +526,152 @@ def make_client(name: str, handle: Any, engine: Any, cfg: Any, md: Any) -> Any:
     return SdkClient(name, handle, cfg.zenoh_prefix)
 
 
+# ----------------------------------------------------------------------------------------------- bare transports
+BARE_TRANSPORTS = ("grpc", "openpi", "zenoh")
+BARE_REPLY = b"\0" * 200  # about the size of a serialized 8 x 4 chunk with its timings
+
+
+def _busy(seconds: float) -> None:
+    """Keep the cores busy with torch work for `seconds`, as inference does between a request and its reply."""
+    a = torch.ones(192, 192)
+    t0 = time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        a = torch.tanh(a @ a)
+
+
+@contextlib.contextmanager
+def bare_server(name: str, work_s: float) -> Iterator[Callable[[bytes], tuple[float, float]]]:
+    """A minimal server for one transport that spends `work_s` of torch compute per request and replies 200 bytes,
+    and a client `send(payload) -> (round trip ms, server handler ms)`: the transport alone, under the same
+    payload and the same compute between request and reply as the real server (no decode, no engine)."""
+    spent: list[float] = []
+
+    def work() -> None:
+        t0 = time.perf_counter()
+        _busy(work_s)
+        spent.append((time.perf_counter() - t0) * 1000.0)
+
+    if name == "grpc":
+        import queue as _queue
+        from concurrent import futures as _futures
+
+        import grpc
+        from w2vla_server.grpc_service import client_options, server_options
+
+        def stream(it, _ctx):
+            for _ in it:
+                work()
+                yield BARE_REPLY
+
+        srv = grpc.server(_futures.ThreadPoolExecutor(4), options=server_options())
+        srv.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(
+            "bare.Bare", {"Stream": grpc.stream_stream_rpc_method_handler(stream)}),))
+        port = srv.add_insecure_port("127.0.0.1:0")
+        srv.start()
+        ch = grpc.insecure_channel(f"127.0.0.1:{port}", options=client_options())
+        q: _queue.SimpleQueue = _queue.SimpleQueue()
+        end = object()
+        call = ch.stream_stream("/bare.Bare/Stream")(iter(q.get, end))
+
+        def send(p: bytes) -> tuple[float, float]:
+            t0 = time.perf_counter()
+            q.put(p)
+            next(call)
+            return (time.perf_counter() - t0) * 1000.0, spent[-1]
+        try:
+            yield send
+        finally:
+            q.put(end)
+            call.cancel()
+            ch.close()
+            srv.stop(0)
+    elif name == "openpi":
+        import asyncio
+
+        from websockets.asyncio.server import serve
+        from websockets.sync.client import connect
+
+        started = threading.Event()
+        box: dict[str, Any] = {}
+
+        async def handler(conn) -> None:
+            async for _ in conn:
+                work()
+                await conn.send(BARE_REPLY)
+
+        async def main() -> None:
+            async with serve(handler, "127.0.0.1", 0, compression=None, max_size=None) as s:
+                box["port"] = s.sockets[0].getsockname()[1]
+                box["stop"] = asyncio.get_running_loop().create_future()
+                started.set()
+                await box["stop"]
+
+        loop = asyncio.new_event_loop()
+        th = threading.Thread(target=loop.run_until_complete, args=(main(),), daemon=True)
+        th.start()
+        started.wait(10)
+        ws = connect(f"ws://127.0.0.1:{box['port']}", compression=None, max_size=None)
+
+        def send(p: bytes) -> tuple[float, float]:
+            t0 = time.perf_counter()
+            ws.send(p)
+            ws.recv()
+            return (time.perf_counter() - t0) * 1000.0, spent[-1]
+        try:
+            yield send
+        finally:
+            ws.close()
+            loop.call_soon_threadsafe(box["stop"].set_result, None)
+            th.join(5)
+    elif name == "zenoh":
+        import zenoh
+        from w2vla_client.transports.zenoh_transport import client_config
+        from w2vla_server.zenoh_service import resolve_endpoints, zenoh_config
+
+        eps = resolve_endpoints(["tcp/127.0.0.1:0"])
+        server = zenoh.open(zenoh_config("peer", eps))
+
+        def on_query(query) -> None:
+            with query:
+                work()
+                query.reply(query.key_expr, BARE_REPLY)
+
+        qable = server.declare_queryable("bare/act", on_query)
+        client = zenoh.open(client_config(eps))
+        querier = client.declare_querier("bare/act", timeout=10.0,
+                                         consolidation=zenoh.ConsolidationMode.NONE)
+
+        def send(p: bytes) -> tuple[float, float]:
+            t0 = time.perf_counter()
+            for r in querier.get(payload=p):
+                r.ok.payload.to_bytes()
+            return (time.perf_counter() - t0) * 1000.0, spent[-1]
+        try:
+            yield send
+        finally:
+            querier.undeclare()
+            qable.undeclare()
+            client.close()
+            server.close()
+    else:
+        raise ValueError(f"bare_server: expected one of {BARE_TRANSPORTS}, got {name!r}")
+
+
+def run_bare(name: str, payload_bytes: int, work_s: float, chunks: int, warmup: int) -> dict[str, Any]:
+    """The bare transport's overhead (round trip - handler time) per request, back to back, at our payload size."""
+    payload = np.random.default_rng(0).integers(0, 256, payload_bytes, dtype=np.uint8).tobytes()
+    over = []
+    with bare_server(name, work_s) as send:
+        for i in range(warmup + chunks):
+            rt, srv = send(payload)
+            if i >= warmup:
+                over.append(rt - srv)
+    return {"overhead_pct_ms": pct(over), "work_ms": 1000.0 * work_s, "payload_bytes": payload_bytes,
+            "what": {"grpc": "grpc sync server, bidi stream, our channel options",
+                     "openpi": "websockets asyncio server + sync client, compression off",
+                     "zenoh": "zenoh peer queryable (callback) + client querier"}[name]}
+
+
 def run_transport(name: str, handle: Any, engine: Any, cfg: Any, md: Any, images: dict, state: Any,
                   instruction: str, chunks: int, warmup: int) -> dict[str, Any]:
     """Back to back, one session: per request round trip, server total, and an interleaved in-process act."""
@@ -651,7 +800,8 @@ def table(res: dict[str, Any]) -> str:
         L.append(f"Transports: 1 session back to back, payload {res['payload']['desc']}, in-process engine.act "
                  f"interleaved (server max_wait_ms 0)")
         L.append(f"  {'transport':<10}{'rt p50':>9}{'p90':>9}{'p99':>9}{'server':>9}{'ovh p50':>9}{'p90':>8}"
-                 f"{'p99':>8}{'inproc':>9}{'rt-inp':>8}   floor p50 (transport.md)   ovh <= floor+1 ms")
+                 f"{'p99':>8}{'inproc':>9}{'rt-inp':>8}{'bare':>7}{'ours':>7}   floor p50 (transport.md)   "
+                 f"ovh <= floor+1 ms")
         for name, t in res["transports"].items():
             if "skipped" in t:
                 L.append(f"  {name:<10}skipped: {t['skipped']}")
@@ -660,10 +810,14 @@ def table(res: dict[str, Any]) -> str:
             fl = t["floor_ms"]
             L.append(f"  {name:<10}{fmt(rt['p50']):>9}{fmt(rt['p90']):>9}{fmt(rt['p99']):>9}"
                      f"{fmt(t['server_total_ms']['p50']):>9}{fmt(o['p50']):>9}{fmt(o['p90']):>8}{fmt(o['p99']):>8}"
-                     f"{fmt(t['inproc_act_ms']['p50']):>9}{fmt(t['overhead_vs_inproc_ms']):>8}   "
+                     f"{fmt(t['inproc_act_ms']['p50']):>9}{fmt(t['overhead_vs_inproc_ms']):>8}"
+                     f"{fmt(t['bare']['overhead_pct_ms']['p50'] if 'bare' in t else None):>7}"
+                     f"{fmt(t.get('overhead_over_bare_ms')):>7}   "
                      f"{fl['lo']:.2f}-{fl['hi']:.2f} ms{'':<15}{'yes' if t['within_1ms_of_floor'] else 'NO'}")
         L.append("  (ms; server = the reply's receipt-to-chunk time; ovh = round trip - server, per request; "
-                 "rt-inp = rt p50 - inproc p50)")
+                 "rt-inp = rt p50 - inproc p50;")
+        L.append("   bare = the same transport with a minimal server that spends the same compute per request "
+                 "(no decode, no engine), ovh p50; ours = ovh - bare)")
     par = res["parallel"]
     if par.get("runs"):
         L.append("")
@@ -937,9 +1091,17 @@ def _main(a: argparse.Namespace) -> int:
                         res["transports"][name] = {"skipped": msg}
                         log.debug("transport failure", exc_info=True)
                         continue
+                    if name in BARE_TRANSPORTS and not a.no_bare:
+                        try:
+                            work_s = t["server_total_ms"]["p50"] / 1000.0
+                            t["bare"] = run_bare(name, payload_bytes(images, state), work_s, a.chunks, a.warmup)
+                            t["overhead_over_bare_ms"] = t["overhead_ms"] - t["bare"]["overhead_pct_ms"]["p50"]
+                        except Exception as e:  # noqa: BLE001 - a baseline must never cost the numbers
+                            notes.append(f"{name}: bare baseline failed ({type(e).__name__}: {str(e)[:200]})")
                     res["transports"][name] = t
                     progress(f"  round trip p50 {t['round_trip_ms']['p50']:.2f} ms, overhead p50 "
-                             f"{t['overhead_ms']:.2f} ms")
+                             f"{t['overhead_ms']:.2f} ms" + (f", bare {name} p50 "
+                             f"{t['bare']['overhead_pct_ms']['p50']:.2f} ms" if "bare" in t else ""))
         finally:
             eng1.close(timeout=10)
 
@@ -1022,7 +1184,9 @@ def summary(res: dict[str, Any]) -> dict[str, Any]:
                        "server_total_p50_ms": t["server_total_ms"]["p50"], "inproc_act_p50_ms": t["inproc_act_ms"]["p50"],
                        "overhead_vs_inproc_ms": t["overhead_vs_inproc_ms"],
                        "floor_ms": [t["floor_ms"]["lo"], t["floor_ms"]["hi"]],
-                       "within_1ms_of_floor": t["within_1ms_of_floor"], "n": t["round_trip_ms"]["n"]}
+                       "within_1ms_of_floor": t["within_1ms_of_floor"], "n": t["round_trip_ms"]["n"],
+                       **({"bare_overhead_ms": t["bare"]["overhead_pct_ms"]["p50"],
+                           "overhead_over_bare_ms": t["overhead_over_bare_ms"]} if "bare" in t else {})}
     par = dict(res["parallel"])
     if par.get("runs"):
         par["runs"] = {k: (v if "skipped" in v else {

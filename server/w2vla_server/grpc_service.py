@@ -20,6 +20,7 @@ Design (numbers from shared/reference/transport.md):
   8-frame 384^2 wrist history 3.5 MB). Act/Stream take raw bytes, so a larger message gets INVALID_ARGUMENT naming
   field "message", expected and got; grpc core's own receive/send limit is set to twice that as a memory backstop
   (beyond it grpc answers RESOURCE_EXHAUSTED itself, without our typed error). grpc's default is 4 MiB.
+* HTTP/2 read-ahead raised from 64 KiB to 4 MiB on both sides (`LOOKAHEAD_BYTES`), for image-sized messages.
 * Keepalive as in transport.md §4/§5.1: pings every 20 s (10 s timeout), allowed without calls, clients may ping
   every 10 s without data and are never struck off; `grpc.so_reuseport=0` so a stale server on the same port
   makes bind fail instead of silently sharing it.
@@ -70,6 +71,10 @@ KEEPALIVE_OPTIONS = [
     ("grpc.keepalive_timeout_ms", 10_000),
     ("grpc.keepalive_permit_without_calls", 1),
 ]
+# Per-stream HTTP/2 read-ahead (grpc's default is 64 KiB): a 300 KB observation then arrives without waiting for
+# WINDOW_UPDATE round trips. Measured here with a zero-time model, 2 x 224x224 + state over the Stream call:
+# overhead p50 1.72 -> 1.56 ms (unary 1.99 -> 1.80 ms).
+LOOKAHEAD_BYTES = 4 * 1024 * 1024
 
 
 def server_options(max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES) -> list[tuple[str, Any]]:
@@ -77,14 +82,16 @@ def server_options(max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES) -> list[t
     hard = 2 * int(max_message_bytes)
     return [("grpc.max_receive_message_length", hard), ("grpc.max_send_message_length", hard),
             *KEEPALIVE_OPTIONS, ("grpc.http2.min_ping_interval_without_data_ms", 10_000),
-            ("grpc.http2.max_ping_strikes", 0), ("grpc.so_reuseport", 0)]
+            ("grpc.http2.max_ping_strikes", 0), ("grpc.so_reuseport", 0),
+            ("grpc.http2.lookahead_bytes", LOOKAHEAD_BYTES)]
 
 
 def client_options(max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES) -> list[tuple[str, Any]]:
     """Channel arguments a client should use with this server (keepalive compatible, no proxy, sizes raised)."""
     hard = 2 * int(max_message_bytes)
     return [("grpc.max_receive_message_length", hard), ("grpc.max_send_message_length", hard),
-            *KEEPALIVE_OPTIONS, ("grpc.enable_http_proxy", 0), ("grpc.http2.max_pings_without_data", 0)]
+            *KEEPALIVE_OPTIONS, ("grpc.enable_http_proxy", 0), ("grpc.http2.max_pings_without_data", 0),
+            ("grpc.http2.lookahead_bytes", LOOKAHEAD_BYTES)]
 
 
 def error_from_rpc(exc: grpc.RpcError) -> errors.W2VLAError:

@@ -7,7 +7,7 @@
 Channel options (reference/transport.md §4-5.1): message limits raised from grpc's 4 MiB, keepalive pings every
 20 s that the server permits (it allows one every 10 s), `grpc.enable_http_proxy=0` so `$http_proxy` is never used
 for a robot's LAN or loopback, and a short reconnect backoff (0.1 s up to 1 s instead of grpc's 1 s up to 120 s)
-so a restarted server is found again within a second. A call on a broken connection fails fast with UNAVAILABLE;
+so a restarted server is found again within a second, and a 4 MiB HTTP/2 read-ahead. A call on a broken connection fails fast with UNAVAILABLE;
 `W2VLAClient` owns the retry policy.
 
 `act` goes over the bidirectional `Stream` RPC by default (`stream=True`): one long-lived call per client, each
@@ -55,7 +55,10 @@ def channel_options(max_message_bytes: int = 64 << 20) -> List[Tuple[str, Any]]:
             ("grpc.keepalive_permit_without_calls", 1), ("grpc.http2.max_pings_without_data", 0),
             ("grpc.enable_http_proxy", 0),
             ("grpc.initial_reconnect_backoff_ms", 100), ("grpc.min_reconnect_backoff_ms", 100),
-            ("grpc.max_reconnect_backoff_ms", 1000)]
+            ("grpc.max_reconnect_backoff_ms", 1000),
+            # HTTP/2 per-stream read-ahead (default 64 KiB): replies and, on the server side, 300 KB observations
+            # need no WINDOW_UPDATE round trips (w2vla_server.grpc_service.LOOKAHEAD_BYTES).
+            ("grpc.http2.lookahead_bytes", 4 * 1024 * 1024)]
 
 
 def error_from_rpc(e: grpc.RpcError) -> errors.W2VLAError:
