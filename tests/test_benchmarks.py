@@ -68,6 +68,10 @@ def test_tiny_in_process_grpc_and_one_session(latency, capsys, tmp_path):
     rt = g["round_trip_ms"]
     assert all(_positive(rt[k]) for k in ("p50", "p90", "p99"))
     assert math.isfinite(g["overhead_ms"]) and g["overhead_ms"] < rt["p50"]
+    # The bare gRPC baseline ran with the same payload and compute: a positive overhead, and ours = ovh - bare.
+    assert _positive(g["bare_overhead_ms"]) and g["bare_overhead_ms"] < rt["p50"]
+    assert g["overhead_over_bare_ms"] == pytest.approx(g["overhead_ms"] - g["bare_overhead_ms"], abs=2e-3)
+    assert d["malloc_tuned"] is True
     par = d["parallel"]
     assert par["transport"] == "grpc"
     one = par["runs"]["1"]

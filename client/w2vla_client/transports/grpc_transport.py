@@ -7,8 +7,8 @@
 Channel options (reference/transport.md §4-5.1): message limits raised from grpc's 4 MiB, keepalive pings every
 20 s that the server permits (it allows one every 10 s), `grpc.enable_http_proxy=0` so `$http_proxy` is never used
 for a robot's LAN or loopback, and a short reconnect backoff (0.1 s up to 1 s instead of grpc's 1 s up to 120 s)
-so a restarted server is found again within a second, and a 4 MiB HTTP/2 read-ahead. A call on a broken connection fails fast with UNAVAILABLE;
-`W2VLAClient` owns the retry policy.
+so a restarted server is found again within a second, and a 4 MiB HTTP/2 read-ahead. A call on a broken
+connection fails fast with UNAVAILABLE; `W2VLAClient` owns the retry policy.
 
 `act` goes over the bidirectional `Stream` RPC by default (`stream=True`): one long-lived call per client, each
 observation one message, each reply a `StreamResponse` (chunk or typed error) in order. transport.md §2 measured
