@@ -139,3 +139,33 @@ def test_cli_prints_episode_lines_then_one_json_line(server):
     doc = json.loads(lines[-1])
     assert SUMMARY_KEYS <= set(doc) and doc["episodes"] == 1 and doc["seeds"] == [7, 7]
     assert any(s.startswith("episode") for s in lines[:-1])
+
+
+def test_a_model_without_state_gets_no_state():
+    """A checkpoint trained with --state-dim 0 (Metadata.state_dim == 0): the harness leaves the env's state out,
+    which the server would refuse by name, and the episode runs without request errors."""
+    import dataclasses
+
+    import torch
+    from w2vla_client import W2VLAClient
+    from w2vla_core.model import W2VLA
+    from w2vla_server.testing import start_server
+    from w2vla_sim.envs import make_env
+
+    base = W2VLA.from_preset("tiny").cfg
+    cfg = dataclasses.replace(base, control_hz=80.0,
+                              action_head=dataclasses.replace(base.action_head, state_dim=0))
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(0)
+        model = W2VLA(cfg).eval()
+    ecfg = ev.EvalConfig(episodes=1, max_steps=15)
+    env = make_env(ecfg.env, size=64, max_episode_steps=15)
+    try:
+        with start_server(model=model, transports=("grpc",)) as srv, \
+                W2VLAClient(srv.grpc_address, timeout_s=30.0) as client:
+            assert client.metadata.state_dim == 0
+            res, lats, _ = ev.run_episode(env, client, seed=3, cfg=ecfg)
+    finally:
+        env.close()
+    assert res.request_errors == 0 and res.steps == 15 and len(lats) >= 1
+    assert res.frames_sent == res.steps

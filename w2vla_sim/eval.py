@@ -319,8 +319,17 @@ class VideoWriter:
 def _observation(obs: dict[str, Any], prompt: str, observe_only: bool = False) -> Any:
     from w2vla_client.types import Observation
 
+    state = obs.get("state")
     return Observation(images=dict(obs["images"]), instruction=prompt,
-                       state=np.asarray(obs["state"], np.float32), observe_only=observe_only)
+                       state=None if state is None else np.asarray(state, np.float32), observe_only=observe_only)
+
+
+def _for_model(obs: dict[str, Any], state_dim: int) -> dict[str, Any]:
+    """The env's observation as the served model takes it: without the state when the model has none
+    (``Metadata.state_dim == 0``, trained with ``--state-dim 0``), which the server would refuse by name."""
+    if state_dim == 0 and "state" in obs:
+        return {k: v for k, v in obs.items() if k != "state"}
+    return obs
 
 
 def _step_dims(action_names: Sequence[str]) -> list[int]:
@@ -353,8 +362,9 @@ def run_episode(env: Any, client: Any, seed: int, cfg: EvalConfig, index: int = 
         step_dims=_step_dims(spec.action_names), execution_steps=cfg.execution_steps,
         request_margin_s=cfg.request_margin_ticks / hz, initial_delay_s=initial_delay_s, clock=clock)
     ctrl.reset()  # the client's session starts over: step 0, empty wrist history
+    sd = int(md.state_dim)
     obs = env.reset(seed)
-    feeder.publish(0, obs)
+    feeder.publish(0, _for_model(obs, sd))
     success, steps, observe_only = False, 0, 0
     try:
         ctrl.start(wait=False)
@@ -365,10 +375,10 @@ def run_episode(env: Any, client: Any, seed: int, cfg: EvalConfig, index: int = 
         limit = min(cfg.max_steps, spec.max_episode_steps)
         for i in range(limit):
             if i > 0:
-                feeder.publish(i, obs)
+                feeder.publish(i, _for_model(obs, sd))
                 clock.advance(1)  # tick i: the request thread takes this frame if a request is due now
             if i not in feeder.claimed:
-                client.act(_observation(obs, spec.prompt, observe_only=True))
+                client.act(_observation(_for_model(obs, sd), spec.prompt, observe_only=True))
                 observe_only += 1
             action = ctrl.action_at(clock.now())
             if video is not None:
@@ -396,7 +406,7 @@ def run_episode(env: Any, client: Any, seed: int, cfg: EvalConfig, index: int = 
 
 def warm_up(client: Any, env: Any, n: int = 3) -> float:
     """A few chunk requests in a throw-away session: the median round trip (s), the controller's first estimate."""
-    obs = env.reset(999)  # an eval layout; only its images are used, nothing is scored
+    obs = _for_model(env.reset(999), int(client.metadata.state_dim))  # an eval layout; nothing is scored
     lat = []
     for _ in range(n):
         t = time.perf_counter()
