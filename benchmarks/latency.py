@@ -71,7 +71,7 @@ DEFAULT_TARGET_HZ = 80.0
 # over its default and malloc-tuned runs; 2 x 224x224x3 uint8 + state = 301 KB): the row matching each transport
 # as we build it. SPEC §5: our overhead should be within ~1 ms of these.
 FLOORS_MS: dict[str, tuple[float, float, str]] = {
-    "grpc": (0.86, 1.14, "gRPC unary, sync server + sync client"),
+    "grpc": (0.68, 0.80, "gRPC bidi stream, sync server + sync client (iterator)"),  # W2VLAClient's act path
     "http": (0.65, 1.06, "uvicorn httptools+uvloop, raw bytes, stdlib http.client + NODELAY"),
     "zenoh": (0.45, 0.68, "Zenoh TCP querier (NONE consolidation), with/without SHM optimisation"),
     "openpi": (0.38, 0.73, "websockets asyncio server + sync client, msgpack (openpi)"),
