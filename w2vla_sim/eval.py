@@ -363,8 +363,8 @@ def run_episode(env: Any, client: Any, seed: int, cfg: EvalConfig, index: int = 
         request_margin_s=cfg.request_margin_ticks / hz, initial_delay_s=initial_delay_s, clock=clock)
     ctrl.reset()  # the client's session starts over: step 0, empty wrist history
     sd = int(md.state_dim)
-    obs = env.reset(seed)
-    feeder.publish(0, _for_model(obs, sd))
+    obs = _for_model(env.reset(seed), sd)
+    feeder.publish(0, obs)
     success, steps, observe_only = False, 0, 0
     try:
         ctrl.start(wait=False)
@@ -375,15 +375,16 @@ def run_episode(env: Any, client: Any, seed: int, cfg: EvalConfig, index: int = 
         limit = min(cfg.max_steps, spec.max_episode_steps)
         for i in range(limit):
             if i > 0:
-                feeder.publish(i, _for_model(obs, sd))
+                feeder.publish(i, obs)
                 clock.advance(1)  # tick i: the request thread takes this frame if a request is due now
             if i not in feeder.claimed:
-                client.act(_observation(_for_model(obs, sd), spec.prompt, observe_only=True))
+                client.act(_observation(obs, spec.prompt, observe_only=True))
                 observe_only += 1
             action = ctrl.action_at(clock.now())
             if video is not None:
                 video.add(obs["images"])
             obs, _, _, truncated, info = env.step(np.asarray(action, np.float32))
+            obs = _for_model(obs, sd)
             steps = i + 1
             if info["success"]:
                 success = True
