@@ -101,6 +101,43 @@ def test_resume_gives_the_same_losses(root, tmp_path):
     assert json.loads((half / "trainer_state" / "progress.json").read_text())["step"] == 6
 
 
+def test_init_weights_fine_tunes_a_stateless_checkpoint_with_state(root, tmp_path):
+    src = train(_tc(root, tmp_path / "src", steps=2, state_dim=0, seed=3))
+    assert src.model_config.action_head.state_dim == 0
+    tiny_lr = {"lr_scale": 1e-9, "warmup_steps": 0, "min_lr": 0.0, "min_lr_mode": "absolute", "grad_clip": 0.0}
+    ft = train(_tc(root, tmp_path / "ft", steps=1, state_dim=4, seed=4, init_weights=str(tmp_path / "src"),
+                   **tiny_lr))
+    fresh = train(_tc(root, tmp_path / "fresh", steps=1, state_dim=4, seed=4, **tiny_lr))
+    s_src, s_ft, s_fresh = src.model.state_dict(), ft.model.state_dict(), fresh.model.state_dict()
+    shared = [k for k in s_src if not k.startswith("action_head.state_encoder.")]
+    assert shared and all(k in s_ft for k in shared)
+    # Every tensor of the source carried over (one step at a vanishing LR moves nothing measurable) ...
+    assert all(torch.allclose(s_ft[k], s_src[k], atol=1e-6) for k in shared)
+    assert not all(torch.allclose(s_fresh[k], s_src[k], atol=1e-6) for k in shared)  # ... which a fresh init does not
+    # ... and the state encoder, which the stateless source lacks, is new.
+    assert any(k.startswith("action_head.state_encoder.") for k in s_ft)
+    assert json.loads((tmp_path / "ft" / "config.json").read_text())["extra"]["train_config"]["init_weights"] == \
+        str(tmp_path / "src")
+
+
+def test_init_weights_reports_and_refuses(root, tmp_path):
+    from safetensors.torch import save_file
+
+    from w2vla_core.checkpoint import init_weights
+    from w2vla_core.model import W2VLA
+
+    train(_tc(root, tmp_path / "src", steps=1, state_dim=0))
+    model = W2VLA.from_preset("tiny")  # state_dim 4: one state encoder more than the source
+    rep = init_weights(model, tmp_path / "src")
+    assert rep.loaded and not rep.unexpected
+    assert rep.missing and all(k.startswith("action_head.state_encoder.") for k in rep.missing)
+    with pytest.raises(FileNotFoundError, match="model.safetensors"):
+        init_weights(model, tmp_path / "nowhere")
+    save_file({"not.a.w2vla.tensor": torch.zeros(2)}, str(tmp_path / "other.safetensors"))
+    with pytest.raises(ValueError, match="no tensor"):
+        init_weights(model, tmp_path / "other.safetensors")
+
+
 def test_cot_annotations_turn_the_cot_loss_on(root, tmp_path):
     import pyarrow as pa
     import pyarrow.parquet as pq

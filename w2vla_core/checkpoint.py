@@ -101,6 +101,65 @@ def read_config(path: str | os.PathLike[str]) -> tuple[W2VLAConfig, dict[str, An
     return W2VLAConfig.from_dict(doc["model"]), doc.get("extra", {})
 
 
+@dataclass
+class InitReport:
+    """What :func:`init_weights` took from a checkpoint: tensor names per outcome."""
+
+    loaded: list[str] = field(default_factory=list)
+    # Present in both, different shapes (e.g. a wider state encoder): left at their fresh init.
+    shape_mismatch: list[str] = field(default_factory=list)
+    # In the model, not in the checkpoint (e.g. the state encoder of a model that had none): fresh init.
+    missing: list[str] = field(default_factory=list)
+    # In the checkpoint, not in the model: ignored.
+    unexpected: list[str] = field(default_factory=list)
+
+
+def init_weights(model, path: str | os.PathLike[str]) -> InitReport:
+    """Initialise `model` from another checkpoint's weights, tensor by tensor: fine-tuning from a checkpoint.
+
+    `path` is a checkpoint folder (its model.safetensors) or a .safetensors file.
+
+    Every tensor whose name and shape match is copied; the rest keep their fresh init and are reported (a
+    checkpoint trained without proprioception has no state encoder; a changed action dim changes the decoder's
+    shape). Raises when the folder has no weights file or when not one tensor matches (the wrong model).
+    """
+    from safetensors import safe_open
+
+    root = Path(path)
+    weights = root if root.suffix == ".safetensors" else root / WEIGHTS
+    if not weights.is_file():
+        raise FileNotFoundError(f"init_weights: expected {weights} (a checkpoint folder written by w2vla-train), "
+                                "it does not exist")
+    own = model.state_dict()
+    skip = _skipped_prefixes(model)
+    rep = InitReport()
+    take: dict[str, torch.Tensor] = {}
+    with safe_open(str(weights), framework="pt") as f:
+        meta = f.metadata() or {}
+        names = list(f.keys())
+        for k in names:
+            if k not in own:
+                rep.unexpected.append(k)
+                continue
+            t = f.get_tensor(k)
+            if tuple(t.shape) != tuple(own[k].shape):
+                rep.shape_mismatch.append(k)
+                continue
+            take[k] = t
+    if not take:
+        raise ValueError(f"init_weights: no tensor of {weights} matches the model by name and shape "
+                         f"({len(names)} in the file, {len(own)} in the model): not a checkpoint of this model")
+    aliases = set(json.loads(meta.get("aliases", "[]")))
+    model.load_state_dict(take, strict=False)
+    rep.loaded = sorted(take)
+    rep.missing = sorted(k for k in own if k not in take and k not in aliases and k not in rep.shape_mismatch
+                         and not (skip and k.startswith(skip)))
+    fresh = rep.shape_mismatch + rep.missing
+    logger.info("init_weights: %d tensors from %s; %d of another shape and %d missing keep their fresh init %s",
+                len(rep.loaded), weights, len(rep.shape_mismatch), len(rep.missing), fresh[:6])
+    return rep
+
+
 def load_checkpoint(path: str | os.PathLike[str], device: str | torch.device = "cpu") -> LoadedCheckpoint:
     from safetensors import safe_open
     from transformers import Qwen3VLConfig

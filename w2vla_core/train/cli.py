@@ -6,6 +6,7 @@
 
     w2vla-train --config train.json                   # a JSON object of TrainConfig fields; flags override it
     w2vla-train --config train.json --resume          # continue OUT/trainer_state up to --steps
+    w2vla-train --config train.json --init-weights runs/tiny --state-dim 4   # fine-tune from a checkpoint
     accelerate launch --num_processes 8 -m w2vla_core.train.cli --preset w2vla-4b --dataset D --out O --steps 80000
     torchrun --nproc_per_node 8 -m w2vla_core.train.cli --config train.json
     w2vla-train --eval-wrist --ckpt runs/tiny --dataset /tmp/mw30 --eval-episodes 27-29
@@ -77,6 +78,9 @@ def build_parser() -> argparse.ArgumentParser:
     a("--out", metavar="DIR", help=f"output folder: final checkpoint, trainer_state/, metrics.jsonl (default {_D.out})")
     a("--preset", metavar="NAME", help=f"model preset: tiny or w2vla-4b (default {_D.preset})")
     a("--model-config", metavar="FILE", help="start from this W2VLAConfig JSON or checkpoint folder instead of a preset")
+    a("--init-weights", metavar="DIR",
+      help="fine-tune: initialise from this checkpoint's weights (tensors matching by name and shape; the rest, "
+           "e.g. a state encoder it lacks, keep their fresh init)")
     a("--set", dest="model_set", metavar="KEY=VALUE", action="append", type=_override,
       help="override a model config field, dotted, JSON value (repeatable), e.g. --set action_head.state_dim=0")
     a("--steps", type=int, metavar="N", help=f"optimizer steps in total (default {_D.steps})")

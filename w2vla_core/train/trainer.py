@@ -44,6 +44,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
+from w2vla_core.checkpoint import init_weights
 from w2vla_core.config import W2VLAConfig, get_config
 from w2vla_core.data.dataset import W2VLADataset, collate
 from w2vla_core.data.lerobot import LeRobotReader
@@ -71,6 +72,9 @@ class TrainConfig:
     preset: str = "tiny"
     # A W2VLAConfig JSON file (or a checkpoint folder / its config.json) to start from instead of the preset.
     model_config: str | None = None
+    # A checkpoint folder whose weights initialise the model (fine-tuning): tensors matching by name and shape are
+    # copied, the rest (e.g. a state encoder the checkpoint lacks) keep their fresh init. A resume overrides it.
+    init_weights: str | None = None
     # Nested overrides of the model config, e.g. {"action_head": {"state_dim": 0}, "history_stride": 2}.
     model: Mapping[str, Any] = field(default_factory=dict)
     # Optimizer steps to train for (the total; a resumed run continues up to it).
@@ -406,6 +410,8 @@ def train(tc: TrainConfig) -> TrainResult:
 
     set_seed(tc.seed)
     model = W2VLA(cfg)
+    if tc.init_weights:
+        init_weights(model, tc.init_weights)
     model.to(accelerator.device)
     ocfg = tc.optim_config()
     if ocfg.warmup_steps >= tc.steps > 0:
