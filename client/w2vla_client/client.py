@@ -202,9 +202,16 @@ class W2VLAClient:
         with self._lock:
             self._check_open()
             o = self._prepare(obs)
-            msg = codec.encode_observation(o)
+            enc = codec.encode_observation_parts(o)
+            msg = enc.header  # session, step and RTC are set on the header; the tensors are encoded once
+            tr = self._transport
+            send = enc if getattr(tr, "accepts_encoded", False) else None
+
+            def call(tt: float) -> pb.ActionChunk:
+                return tr.act(send if send is not None else enc.to_message(), tt)
+
             if o.stateless:  # nothing kept on the server: no session, the observation's own step
-                return self._finish(self._retry(lambda tt: self._transport.act(msg, tt), "act", t), False)
+                return self._finish(self._retry(call, "act", t), False)
             recreated = resynced = False
             for _ in range(4):
                 if self._session is None:
@@ -212,7 +219,7 @@ class W2VLAClient:
                 msg.session_id = self._sid
                 msg.step = self._step
                 try:
-                    m = self._retry(lambda tt: self._transport.act(msg, tt), "act", t)
+                    m = self._retry(call, "act", t)
                 except errors.StepOrderError as e:
                     if e.field == "step" and e.expected.lstrip("-").isdigit() and not resynced:
                         log.warning("step out of order (sent %d, the server expects %s): resynchronizing",

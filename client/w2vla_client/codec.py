@@ -15,7 +15,7 @@ outside the allow-list, a shape that does not match the byte count, or an oversi
 from __future__ import annotations
 
 import math
-from typing import Dict, Mapping, Optional
+from typing import Any, Dict, List, Mapping, Optional, Tuple
 
 import numpy as np
 
@@ -43,27 +43,32 @@ def encode_tensor(a: np.ndarray, out: Optional[pb.Tensor] = None) -> pb.Tensor:
 
 def decode_tensor(t: pb.Tensor, field: str) -> np.ndarray:
     """Tensor message -> read-only numpy array; raises InvalidObservationError naming `field`."""
-    if t.dtype not in ALLOWED_DTYPES:
+    # Read the bytes field once: every `t.data` access builds a new bytes object, a copy of the whole payload
+    # (about 40 us for a 224x224 image, more when glibc page-faults a fresh buffer; transport.md §1.3).
+    return tensor_from_wire(t.dtype, t.shape, t.data, field)
+
+
+def tensor_from_wire(dtype: str, shape, data, field: str) -> np.ndarray:
+    """A tensor's fields (dtype string, shape, payload: bytes or a memoryview) -> read-only numpy array, validated
+    as `decode_tensor` does; the array is a view of `data`, no copy."""
+    if dtype not in ALLOWED_DTYPES:
         raise errors.InvalidObservationError(
-            f"{field}: expected dtype one of {sorted(ALLOWED_DTYPES)}, got {t.dtype!r}", field=field,
-            expected=f"dtype in {sorted(ALLOWED_DTYPES)}", got=repr(t.dtype))
-    shape = tuple(int(s) for s in t.shape)
+            f"{field}: expected dtype one of {sorted(ALLOWED_DTYPES)}, got {dtype!r}", field=field,
+            expected=f"dtype in {sorted(ALLOWED_DTYPES)}", got=repr(dtype))
+    shape = tuple(int(s) for s in shape)
     if any(s < 0 for s in shape):
         raise errors.InvalidObservationError(f"{field}: expected a non-negative shape, got {shape}", field=field,
                                              expected="non-negative shape", got=str(shape))
-    # Read the bytes field once: every `t.data` access builds a new bytes object, a copy of the whole payload
-    # (about 40 us for a 224x224 image, more when glibc page-faults a fresh buffer; transport.md §1.3).
-    data = t.data
     size = len(data)
     if size > MAX_TENSOR_BYTES:
         raise errors.InvalidObservationError(f"{field}: expected at most {MAX_TENSOR_BYTES} bytes, got {size}",
                                              field=field, expected=f"<= {MAX_TENSOR_BYTES} bytes",
                                              got=f"{size} bytes")
-    dt = np.dtype(t.dtype)
+    dt = np.dtype(dtype)
     n = math.prod(shape)  # exact Python ints (np.prod costs ~15 us per call here)
     if n * dt.itemsize != size:
         raise errors.InvalidObservationError(
-            f"{field}: expected {n * dt.itemsize} bytes for shape {shape} {t.dtype}, got {size}",
+            f"{field}: expected {n * dt.itemsize} bytes for shape {shape} {dtype}, got {size}",
             field=field, expected=f"{n * dt.itemsize} bytes", got=f"{size} bytes")
     return np.frombuffer(data, dtype=dt).reshape(shape)
 
@@ -94,7 +99,92 @@ def encode_observation(obs: Observation) -> pb.Observation:
     return m
 
 
+def _varint(n: int) -> bytes:
+    out = bytearray()
+    while n > 0x7F:
+        out.append((n & 0x7F) | 0x80)
+        n >>= 7
+    out.append(n)
+    return bytes(out)
+
+
+def _len_prefix(field_number: int, length: int) -> bytes:
+    """Tag and length of a length-delimited protobuf field (wire type 2)."""
+    return _varint((field_number << 3) | 2) + _varint(length)
+
+
+def _tensor_parts(a: np.ndarray) -> Tuple[List[Any], int]:
+    """A serialized `Tensor` as buffers (the header, then a zero-copy view of the array) and its length."""
+    a = np.asarray(a)
+    if a.dtype.byteorder == ">" or (a.dtype.byteorder == "=" and not np.little_endian):
+        a = a.astype(a.dtype.newbyteorder("<"))
+    head = pb.Tensor(dtype=a.dtype.str, shape=a.shape).SerializeToString()
+    if not a.nbytes:
+        return [head], len(head)
+    data = np.ascontiguousarray(a).reshape(-1).view(np.uint8)
+    tag = _len_prefix(3, data.nbytes)
+    return [head, tag, data], len(head) + len(tag) + data.nbytes
+
+
+def _map_entry_parts(field_number: int, key: str, a: np.ndarray) -> List[Any]:
+    k = key.encode("utf-8")
+    key_field = _len_prefix(1, len(k)) + k
+    value, n = _tensor_parts(a)
+    value_tag = _len_prefix(2, n)
+    return [_len_prefix(field_number, len(key_field) + len(value_tag) + n), key_field, value_tag, *value]
+
+
+class EncodedObservation:
+    """An observation ready for the wire, the payload never copied until the one join that sends it.
+
+    `header` is a `pb.Observation` without tensors (session id, step, timestamp, instruction, flags, RTC: the client
+    sets the session and step on it per attempt); `parts` are the serialized tensor fields (images, state, wrist
+    history) as buffers, the pixel data as views of the caller's arrays. Fields in any order and concatenated
+    serializations are valid protobuf, so `SerializeToString()` parses as the same `pb.Observation` that
+    `encode_observation` builds, with one copy of each image instead of three (`tobytes`, the assignment into the
+    message, the serialization). Keep the arrays unchanged until the call returns.
+    """
+
+    __slots__ = ("header", "parts")
+
+    def __init__(self, header: pb.Observation, parts: List[Any]) -> None:
+        self.header = header
+        self.parts = parts
+
+    def SerializeToString(self) -> bytes:  # noqa: N802 - the protobuf message method it stands in for
+        return b"".join([self.header.SerializeToString(), *self.parts])
+
+    def to_message(self) -> pb.Observation:
+        """The same observation as a protobuf message (for transports that want one)."""
+        return pb.Observation.FromString(self.SerializeToString())
+
+
+def encode_observation_parts(obs: Observation) -> EncodedObservation:
+    """`encode_observation` for the wire: see `EncodedObservation`."""
+    header = encode_observation(Observation(images={}, instruction=obs.instruction, state=None,
+                                            session_id=obs.session_id, step=obs.step, timestamp=obs.timestamp,
+                                            stateless=obs.stateless, rtc=obs.rtc, observe_only=obs.observe_only))
+    parts: List[Any] = []
+    for k, v in obs.images.items():
+        parts += _map_entry_parts(4, k, v)
+    if obs.state is not None:
+        value, n = _tensor_parts(np.asarray(obs.state))
+        parts += [_len_prefix(5, n), *value]
+    for k, v in obs.wrist_history.items():
+        parts += _map_entry_parts(7, k, v)
+    return EncodedObservation(header, parts)
+
+
 def decode_observation(m: pb.Observation) -> Observation:
+    return observation_with_tensors(m, _decode_map(m.images, "images"),
+                                    decode_tensor(m.state, "state") if m.HasField("state") else None,
+                                    _decode_map(m.wrist_history, "wrist_history"))
+
+
+def observation_with_tensors(m: pb.Observation, images: Dict[str, np.ndarray], state: Optional[np.ndarray],
+                             wrist_history: Dict[str, np.ndarray]) -> Observation:
+    """An `Observation` from a message's scalar fields and RTC request, with tensors decoded elsewhere (the
+    server's zero-copy wire decoder)."""
     rtc = None
     if m.HasField("rtc"):
         r = m.rtc
@@ -102,10 +192,9 @@ def decode_observation(m: pb.Observation) -> Observation:
                          prev_chunk_start_step=r.prev_chunk_start_step, mode=r.mode or "vjp",
                          max_guidance=r.max_guidance)
     return Observation(
-        images=_decode_map(m.images, "images"), instruction=m.instruction,
-        state=decode_tensor(m.state, "state") if m.HasField("state") else None, session_id=m.session_id,
-        step=m.step, timestamp=m.timestamp, wrist_history=_decode_map(m.wrist_history, "wrist_history"),
-        stateless=m.stateless, rtc=rtc, observe_only=m.observe_only)
+        images=images, instruction=m.instruction, state=state, session_id=m.session_id, step=m.step,
+        timestamp=m.timestamp, wrist_history=wrist_history, stateless=m.stateless, rtc=rtc,
+        observe_only=m.observe_only)
 
 
 def observation_from_dict(d: Mapping, *, session_id: str = "", step: int = 0, timestamp: float = 0.0) -> Observation:

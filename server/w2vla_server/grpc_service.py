@@ -49,6 +49,7 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from w2vla_client import codec, errors
 from w2vla_client.proto.w2vla.v1 import policy_pb2 as pb
 
+from w2vla_server import wire
 from w2vla_server.auth import as_typed_error, check_token, new_request_id, parse_proto
 
 log = logging.getLogger("w2vla_server.grpc")
@@ -147,7 +148,7 @@ class PolicyServicer:
 
     def _observation(self, data: bytes):
         self._size(data)
-        return codec.decode_observation(parse_proto(pb.Observation, data, "message"))
+        return wire.decode_observation(data, "message")  # zero-copy images (wire.py)
 
     def _act(self, obs, rid: str, context: grpc.ServicerContext, slot: list | None = None):
         """Run one observation; a caller that goes away cancels it while it is still queued.

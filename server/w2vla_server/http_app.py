@@ -86,6 +86,7 @@ from w2vla_client import codec, errors
 from w2vla_client.proto.w2vla.v1 import policy_pb2 as pb
 from w2vla_client.types import ActionChunk, Observation, RTCRequest
 
+from . import wire
 from .auth import as_typed_error, check_token, error_dict, parse_proto
 
 try:
@@ -391,12 +392,11 @@ def build_app(engine, token: str | None = None, max_message_bytes: int = DEFAULT
     async def do_act(request: Request, proto_reply: bool, session_id: str) -> Response:
         timeout = timeout_of(request)
         if _proto_body(request.headers):
-            m = parse_proto(pb.Observation, await read_body(request), "body")
+            obs = wire.decode_observation(await read_body(request), "body")  # zero-copy images (wire.py)
             if session_id:
-                if m.session_id and m.session_id != session_id:
-                    raise _bad("session_id", f"{session_id!r} (the session in the path)", repr(m.session_id))
-                m.session_id = session_id
-            obs = codec.decode_observation(m)
+                if obs.session_id and obs.session_id != session_id:
+                    raise _bad("session_id", f"{session_id!r} (the session in the path)", repr(obs.session_id))
+                obs = dataclasses.replace(obs, session_id=session_id)
         else:
             raw = await read_body(request)
             if len(raw) > JSON_OFFLOAD_BYTES:

@@ -56,6 +56,7 @@ from collections.abc import Iterable
 from w2vla_client import codec, errors
 from w2vla_client.proto.w2vla.v1 import policy_pb2 as pb
 
+from . import wire
 from .auth import as_typed_error, check_token, parse_proto
 
 try:
@@ -180,7 +181,7 @@ class ZenohHandle:
             with self._lock:
                 self._inflight += 1
             try:
-                obs = codec.decode_observation(parse_proto(pb.Observation, data, "payload"))
+                obs = wire.decode_observation(data, "payload")  # zero-copy images (wire.py)
                 chunk = self._engine.act(obs, timeout_s=timeout)
             finally:
                 with self._lock:

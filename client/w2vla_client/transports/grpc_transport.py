@@ -81,8 +81,13 @@ def error_from_rpc(e: grpc.RpcError) -> errors.W2VLAError:
     return errors.from_code(mapped, f"gRPC {name}: {details}")
 
 
+def _serialize(m: Any) -> bytes:  # a protobuf message or a codec.EncodedObservation
+    return m.SerializeToString()
+
+
 class GrpcTransport(Transport):
     name = "grpc"
+    accepts_encoded = True
 
     def __init__(self, host: str, port: int, token: Optional[str] = None, max_message_bytes: int = 64 << 20,
                  options: Optional[Sequence[Tuple[str, Any]]] = None, stream: bool = True) -> None:
@@ -90,7 +95,7 @@ class GrpcTransport(Transport):
         opts = dict(channel_options(max_message_bytes))
         opts.update(dict(options or ()))
         self._channel = grpc.insecure_channel(self.address, options=list(opts.items()))
-        self._rpc = {name: self._channel.unary_unary(SERVICE + name, request_serializer=req.SerializeToString,
+        self._rpc = {name: self._channel.unary_unary(SERVICE + name, request_serializer=_serialize,
                                                      response_deserializer=rep.FromString)
                      for name, (req, rep) in _METHODS.items()}
         self._md = (("authorization", f"Bearer {token}"),) if token else None
@@ -160,7 +165,7 @@ class _ActStream:
 
     def __init__(self, channel: grpc.Channel, md) -> None:
         self._requests: "queue.SimpleQueue[Any]" = queue.SimpleQueue()
-        rpc = channel.stream_stream(SERVICE + "Stream", request_serializer=pb.Observation.SerializeToString,
+        rpc = channel.stream_stream(SERVICE + "Stream", request_serializer=_serialize,
                                     response_deserializer=pb.StreamResponse.FromString)
         self._call = rpc(iter(self._requests.get, _END), metadata=md)
         self.broken = False

@@ -39,6 +39,7 @@ def client_config(connect: Sequence[str]) -> zenoh.Config:
 
 class ZenohTransport(Transport):
     name = "zenoh"
+    accepts_encoded = True
 
     def __init__(self, host: str, port: int, token: Optional[str] = None, prefix: str = "w2vla",
                  connect: Optional[Sequence[str]] = None) -> None:
