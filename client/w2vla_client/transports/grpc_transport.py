@@ -81,8 +81,8 @@ def error_from_rpc(e: grpc.RpcError) -> errors.W2VLAError:
     return errors.from_code(mapped, f"gRPC {name}: {details}")
 
 
-def _serialize(m: Any) -> bytes:  # a protobuf message or a codec.EncodedObservation
-    return m.SerializeToString()
+def _serialize(m: Any) -> bytes:  # bytes, a protobuf message or a codec.EncodedObservation
+    return m if isinstance(m, bytes) else m.SerializeToString()
 
 
 class GrpcTransport(Transport):
@@ -190,7 +190,9 @@ class _ActStream:
         self._steps += 1
         self._deadline = (self._steps, time.monotonic() + float(timeout_s))
         try:
-            self._requests.put(obs)
+            # Serialized here, not on grpc's request thread: an EncodedObservation holds views of the caller's
+            # arrays, which must not be read after this call returns (a step that outlives its deadline).
+            self._requests.put(obs.SerializeToString())
             reply = next(self._call)
         except StopIteration:
             self.broken = True
