@@ -94,10 +94,13 @@ def parse_proto(cls: type[M], data: bytes, what: str = "body") -> M:
                                              got=f"{len(data)} unparseable bytes") from None
 
 
-def _varint(b: bytes, i: int) -> tuple[int, int]:
+def read_varint(b, i: int, end: int | None = None) -> tuple[int, int]:
+    """(value, next index) of the protobuf varint at b[i] (bytes or memoryview), read no further than `end`;
+    ValueError when it is truncated or longer than 64 bits."""
+    end = len(b) if end is None else end
     shift = result = 0
     while True:
-        if i >= len(b) or shift > 63:
+        if i >= end or shift > 63:
             raise ValueError("truncated varint")
         c = b[i]
         i += 1
@@ -112,16 +115,16 @@ def _bad_utf8_field(desc, data: bytes, prefix: str = "") -> str | None:
     i = 0
     try:
         while i < len(data):
-            tag, i = _varint(data, i)
+            tag, i = read_varint(data, i)
             num, wt = tag >> 3, tag & 7
             if wt == 0:
-                _, i = _varint(data, i)
+                _, i = read_varint(data, i)
             elif wt == 1:
                 i += 8
             elif wt == 5:
                 i += 4
             elif wt == 2:
-                n, i = _varint(data, i)
+                n, i = read_varint(data, i)
                 chunk, i = data[i:i + n], i + n
                 fd = desc.fields_by_number.get(num)
                 if fd is None:
@@ -154,10 +157,10 @@ def _bad_utf8_field(desc, data: bytes, prefix: str = "") -> str | None:
 def _map_entry_fields(chunk: bytes) -> dict[int, bytes]:
     out, i = {}, 0
     while i < len(chunk):
-        tag, i = _varint(chunk, i)
+        tag, i = read_varint(chunk, i)
         if tag & 7 != 2:
             return out
-        n, i = _varint(chunk, i)
+        n, i = read_varint(chunk, i)
         out[tag >> 3], i = chunk[i:i + n], i + n
     return out
 

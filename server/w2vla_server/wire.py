@@ -25,39 +25,26 @@ from w2vla_client import codec
 from w2vla_client.proto.w2vla.v1 import policy_pb2 as pb
 from w2vla_client.types import Observation
 
-from w2vla_server.auth import parse_proto
+from w2vla_server.auth import parse_proto, read_varint
 
 _IMAGES, _STATE, _WRIST = 4, 5, 7  # pb.Observation field numbers holding tensors
 _TENSOR_FIELDS = frozenset({_IMAGES, _STATE, _WRIST})
 
 
-class _NotCanonical(Exception):
+class _NotCanonical(ValueError):
     """The fast path cannot decode this message exactly; the protobuf path will."""
-
-
-def _varint(b: memoryview, i: int, end: int) -> tuple[int, int]:
-    shift = result = 0
-    while True:
-        if i >= end or shift > 63:
-            raise _NotCanonical
-        c = b[i]
-        i += 1
-        result |= (c & 0x7F) << shift
-        if c < 0x80:
-            return result, i
-        shift += 7
 
 
 def _skip(b: memoryview, i: int, end: int, wire_type: int) -> int:
     """Index after a field's value of this wire type."""
     if wire_type == 0:
-        return _varint(b, i, end)[1]
+        return read_varint(b, i, end)[1]
     if wire_type == 1:
         j = i + 8
     elif wire_type == 5:
         j = i + 4
     elif wire_type == 2:
-        n, i = _varint(b, i, end)
+        n, i = read_varint(b, i, end)
         j = i + n
     else:
         raise _NotCanonical
@@ -76,10 +63,10 @@ def _tensor(b: memoryview, i: int, end: int) -> tuple[str, list[int], Any]:
     data: Any = None
     shape: list[int] = []
     while i < end:
-        tag, i = _varint(b, i, end)
+        tag, i = read_varint(b, i, end)
         num, wt = tag >> 3, tag & 7
         if num == 1 and wt == 2 and dtype is None:
-            n, i = _varint(b, i, end)
+            n, i = read_varint(b, i, end)
             if i + n > end:
                 raise _NotCanonical
             try:
@@ -88,18 +75,18 @@ def _tensor(b: memoryview, i: int, end: int) -> tuple[str, list[int], Any]:
                 raise _NotCanonical from None
             i += n
         elif num == 2 and wt == 2:  # packed shape (what protobuf writes)
-            n, i = _varint(b, i, end)
+            n, i = read_varint(b, i, end)
             stop = i + n
             if stop > end:
                 raise _NotCanonical
             while i < stop:
-                v, i = _varint(b, i, stop)
+                v, i = read_varint(b, i, stop)
                 shape.append(_int64(v))
         elif num == 2 and wt == 0:  # unpacked shape (also valid protobuf)
-            v, i = _varint(b, i, end)
+            v, i = read_varint(b, i, end)
             shape.append(_int64(v))
         elif num == 3 and wt == 2 and data is None:
-            n, i = _varint(b, i, end)
+            n, i = read_varint(b, i, end)
             if i + n > end:
                 raise _NotCanonical
             data = b[i:i + n]
@@ -115,11 +102,11 @@ def _map_entry(b: memoryview, i: int, end: int) -> tuple[str, tuple[str, list[in
     key: str | None = None
     value = None
     while i < end:
-        tag, i = _varint(b, i, end)
+        tag, i = read_varint(b, i, end)
         num, wt = tag >> 3, tag & 7
         if wt != 2 or num not in (1, 2):
             raise _NotCanonical
-        n, i = _varint(b, i, end)
+        n, i = read_varint(b, i, end)
         if i + n > end:
             raise _NotCanonical
         if num == 1 and key is None:
@@ -147,7 +134,7 @@ def _split(data: bytes) -> tuple[bytes, dict, Any, dict]:
     i = 0
     while i < end:
         start = i
-        tag, i = _varint(b, i, end)
+        tag, i = read_varint(b, i, end)
         num, wt = tag >> 3, tag & 7
         if num not in _TENSOR_FIELDS:
             i = _skip(b, i, end, wt)
@@ -155,7 +142,7 @@ def _split(data: bytes) -> tuple[bytes, dict, Any, dict]:
             continue
         if wt != 2:
             raise _NotCanonical
-        n, i = _varint(b, i, end)
+        n, i = read_varint(b, i, end)
         stop = i + n
         if stop > end:
             raise _NotCanonical
