@@ -171,8 +171,11 @@ def test_acceptance_no_starvation_no_wait_smooth_switches(blend):
 
 
 def test_rtc_requests_carry_d_s_and_the_previous_chunk():
+    # Latencies alternate 45 / 55 ms (1.35 / 1.65 policy steps): the decaying max then sits at 1.4-1.65 steps, so
+    # d = 2 covers every delay with 11 ms to spare. (Uniformly random latencies made coverage itself a coin toss:
+    # a decaying max covers a uniform 40-80 ms delay about 3 times in 4, too few samples to judge in 2.5 s.)
     def check():
-        policy = TrajectoryPolicy()
+        policy = TrajectoryPolicy(latency=lambda i: 0.045 + 0.010 * (i % 2))
         ctrl, st, rec = run_push(policy, 2.5, blend="rtc")
         calls = [c for c in policy.calls if "t_out" in c]
         assert len(calls) >= 5
@@ -186,15 +189,16 @@ def test_rtc_requests_carry_d_s_and_the_previous_chunk():
             assert 0 <= r.delay_steps <= H - r.executed_steps
             assert r.delay_steps <= r.executed_steps  # d <= s <= H - d
             assert r.mode == "vjp"
-        # d covers the delay that really elapsed (the estimate is a decaying max of recent delays + a margin).
-        # Early on the window holds one or two samples, so judge from the third request on.
-        later = calls[3:]
+        # d covers the delay that really elapsed (the estimate is a decaying max of recent delays). The first
+        # request's delay is kept out of the estimate (a warm-up), so judge from the third request on.
+        later = calls[2:]
         delays = [(c["t_out"] - c["t_obs"]) * HZ for c in later]
         covered = [c["rtc"].delay_steps >= d for c, d in zip(later, delays)]
-        # A delay far above the others (the shared VM stalled) is one no estimate from past delays can cover.
-        spike = any(not ok and d > 1.5 * float(np.median(delays)) for ok, d in zip(covered, delays))
-        return bool(np.mean(covered) >= 0.6), spike or st.tick_jitter_max_ms > STALL_MS, f"covered {covered}, " \
-            f"delays {np.round(delays, 2).tolist()} steps"
+        # A request that took 10 ms more than its injected latency (the shared VM stalled) is one no estimate
+        # from past delays can cover.
+        stalled = any(not ok and (c["t_out"] - c["t_obs"]) - c["lat"] > 0.010 for ok, c in zip(covered, later))
+        return all(covered), stalled or st.tick_jitter_max_ms > STALL_MS, f"covered {covered}, " \
+            f"delays {np.round(delays, 2).tolist()} steps, d {[c['rtc'].delay_steps for c in later]}"
 
     attempts(check)
 
