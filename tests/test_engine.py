@@ -220,6 +220,31 @@ def test_act_async_bridges_to_the_worker(engine):
     assert [c.session_id for c in chunks] == sids
 
 
+def test_act_async_deadline_and_a_caller_that_goes_away(ckpt):
+    eng = Engine(ckpt, ServerConfig(max_batch=8, max_wait_ms=400, warmup=False)).start()
+    try:
+        md = eng.metadata
+        a, b, c = (eng.create_session().session_id for _ in range(3))
+        eng.act(_obs(md, b))  # b is active: requests of a and c wait up to 400 ms for batch-mates
+
+        async def main():
+            with pytest.raises(DeadlineExceededError) as ei:
+                await eng.act_async(_obs(md, a), timeout_s=0.05)
+            assert ei.value.field == "timeout" and ei.value.request_id
+            task = asyncio.ensure_future(eng.act_async(_obs(md, c)))
+            await asyncio.sleep(0.05)
+            task.cancel()  # e.g. the websocket closed
+            with pytest.raises(asyncio.CancelledError):
+                await task
+            # the loop stays usable and the engine answers the next request
+            return await eng.act_async(dataclasses.replace(_obs(md, b), step=1))
+
+        assert asyncio.run(main()).start_step == 1
+        assert "w2vla_requests_cancelled_total 2" in eng.metrics_text()  # neither queued request ran
+    finally:
+        eng.close()
+
+
 class Exploding(torch.nn.Module):
     def __init__(self, inner: torch.nn.Module) -> None:
         super().__init__()

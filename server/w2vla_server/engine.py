@@ -26,8 +26,8 @@ Implements `w2vla_server.api.EngineAPI` (transports are typed against that proto
 
 `infer_staged` calls the model's modules in the order `W2VLA.encode` + `predict_chunk` do and gives exactly
 `predict_chunk`'s result for the same noise (tests/test_engine.py checks it). Inference never runs on the caller's
-thread or an event loop: `act` blocks on a `concurrent.futures.Future`, `act_async` awaits it through
-`asyncio.wrap_future` (the result crosses threads with `loop.call_soon_threadsafe`). `close()` drains: new requests
+thread or an event loop: `act` blocks on a `concurrent.futures.Future`, `act_async` awaits it (the worker's
+completion crosses threads with one `loop.call_soon_threadsafe`). `close()` drains: new requests
 get UNAVAILABLE, queued and running ones finish (up to `drain_timeout_s`), then the worker stops. Unexpected
 exceptions are logged with their traceback under the request id; callers only ever see the typed
 `w2vla_client.errors` classes.
@@ -107,6 +107,12 @@ def request_seed(base_seed: int, session_id: str, step: int) -> int:
 def request_noise(seed: int, horizon: int, action_dim: int) -> torch.Tensor:
     """Initial flow noise (H, A) float32 for one request (CPU generator, so identical on every device)."""
     return torch.randn((horizon, action_dim), generator=torch.Generator().manual_seed(seed), dtype=torch.float32)
+
+
+def _release(waiter: asyncio.Future) -> None:
+    """Wake `act_async`'s waiter (on its loop), once."""
+    if not waiter.done():
+        waiter.set_result(None)
 
 
 class _ChunkFuture(concurrent.futures.Future):
@@ -407,18 +413,38 @@ class Engine:
         return self.result(self.submit(obs), timeout_s)
 
     async def act_async(self, obs: Observation, timeout_s: float | None = None) -> ActionChunk:
-        """Awaits the chunk; validation runs inline (cheap), inference on the worker thread."""
+        """Awaits the chunk; validation runs inline (cheap), inference on the worker thread.
+
+        The worker's completion wakes this coroutine with one `call_soon_threadsafe` (`asyncio.wrap_future` +
+        `wait_for` took two more loop iterations and a task: about 0.1 ms per request after inference, cold).
+        """
         fut = self.submit(obs)
         timeout = self._timeout(timeout_s)
+        loop = asyncio.get_running_loop()
+        waiter = loop.create_future()
+
+        def wake(_: concurrent.futures.Future) -> None:  # on the worker thread (here, if already done)
+            try:
+                loop.call_soon_threadsafe(_release, waiter)
+            except RuntimeError:  # the loop has closed: nobody is waiting any more
+                pass
+
+        fut.add_done_callback(wake)
+        deadline = loop.call_later(timeout, _release, waiter)
         try:
-            return await asyncio.wait_for(asyncio.wrap_future(fut), timeout)
-        except asyncio.TimeoutError:
-            fut.cancel()
-            raise self._deadline(fut, timeout) from None
-        except asyncio.CancelledError:
+            await waiter
+        except asyncio.CancelledError:  # the caller went away (e.g. its connection closed)
             if fut.cancel():
                 self._note_cancel(fut)
             raise
+        finally:
+            deadline.cancel()
+        if not fut.done():  # woken by the deadline
+            if fut.cancel():
+                self._note_cancel(fut)
+            raise self._deadline(fut, timeout)
+        try:
+            return fut.result()  # a chunk, or the typed inference error
         except concurrent.futures.CancelledError:
             raise self._cancelled(fut) from None
 
