@@ -239,9 +239,17 @@ def decode_timings(m: pb.StageTimings) -> StageTimings:
                         batch_size=m.batch_size)
 
 
-def encode_chunk(c: ActionChunk) -> pb.ActionChunk:
-    m = pb.ActionChunk(start_step=c.start_step, timings=encode_timings(c.timings), server_time=c.server_time,
-                       session_id=c.session_id, request_id=c.request_id, session_recreated=c.session_recreated)
+def encode_chunk(c: ActionChunk, out: Optional[pb.ActionChunk] = None) -> pb.ActionChunk:
+    """The chunk as a message; `out` (e.g. a `StreamResponse.chunk` field) is filled in place instead of copied."""
+    m = pb.ActionChunk() if out is None else out
+    m.start_step, m.server_time = c.start_step, c.server_time
+    m.session_id, m.request_id, m.session_recreated = c.session_id, c.request_id, c.session_recreated
+    t, mt = c.timings, m.timings
+    mt.queue_ms, mt.preprocess_ms, mt.vlm_ms, mt.wrist_encoder_ms = t.queue_ms, t.preprocess_ms, t.vlm_ms, \
+        t.wrist_encoder_ms
+    mt.predictor_adapter_ms, mt.action_head_ms, mt.postprocess_ms = t.predictor_adapter_ms, t.action_head_ms, \
+        t.postprocess_ms
+    mt.total_ms, mt.batch_size = t.total_ms, t.batch_size
     encode_tensor(np.asarray(c.actions, dtype=np.float32), m.actions)
     return m
 

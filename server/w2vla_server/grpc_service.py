@@ -252,7 +252,9 @@ class PolicyServicer:
             try:
                 obs = self._observation(data)
                 edge = False
-                resp = pb.StreamResponse(chunk=codec.encode_chunk(self._act(obs, rid, context, slot)))
+                chunk = self._act(obs, rid, context, slot)
+                resp = pb.StreamResponse()
+                codec.encode_chunk(chunk, resp.chunk)  # filled in place, not copied in
             except Exception as e:  # noqa: BLE001 - a per-request error, the stream stays open
                 err = as_typed_error(e, log, rid, context="gRPC Stream")
                 if edge or not isinstance(e, errors.W2VLAError):
