@@ -2,9 +2,10 @@
 
 A real engine and gRPC transport (`w2vla_server.testing.start_server`) serve `w2vla_sim/assets/tiny/`, and
 `w2vla_sim.eval` drives `metaworld/pick-place-v3` through `W2VLAClient` and the `RealtimeController` on the
-simulated clock. Episodes are short (`max_steps` 40-60), so success is measured and reported, not asserted (the
-figure is in docs/demo.md). What is asserted: the JSON line's keys, fresh layouts only, and that every env step's
-frame reached the server exactly once and in order (the wrist history has the training spacing).
+simulated clock. Most episodes are short (`max_steps` 25-60), their success reported, not asserted; one test runs 6
+full-length episodes and asserts that at least half succeed (the checkpoint is trained for the task: the figure is
+in docs/demo.md). Also asserted: the JSON line's keys, fresh layouts only, and that every env step's frame reached
+the server exactly once and in order (the wrist history has the training spacing).
 """
 
 from __future__ import annotations
@@ -104,6 +105,23 @@ def test_closed_loop_through_server_and_client(server, tmp_path):
     assert len([s for s in lines if s.startswith("episode")]) == 2
     assert video.is_file() and video.stat().st_size > 0
     print("closed loop (2 episodes, <= 60 steps):", json.dumps({k: summary[k] for k in sorted(SUMMARY_KEYS)}))
+
+
+@needs_ckpt
+def test_the_bundled_checkpoint_solves_fresh_layouts(server):
+    """The bundled checkpoint is trained for pick-place (86 and 89 of 100 on fresh layouts 0-99 and 100-199,
+    docs/demo.md): 6 full-length episodes on fresh layouts, at least half solved. A policy that ignored its views
+    and state would solve none: the object and the goal move with every layout."""
+    from w2vla_client import W2VLAClient
+
+    cfg = ev.EvalConfig(episodes=6, seed_offset=10)  # layouts 10-15, up to 500 steps each
+    with W2VLAClient(server.grpc_address, timeout_s=30.0) as client:
+        client.connect()
+        summary = ev.evaluate(client, cfg, print_fn=None)
+    assert summary["seeds"] == [10, 15] and summary["request_errors"] == 0
+    assert summary["successes"] >= 3, (summary["successes"], summary["failed_seeds"])
+    print("bundled checkpoint, layouts 10-15:", json.dumps({k: summary[k] for k in ("successes", "failed_seeds",
+                                                                                   "mean_steps_success")}))
 
 
 @needs_ckpt
