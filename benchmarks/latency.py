@@ -610,17 +610,15 @@ def bare_server(name: str, work_s: float) -> Iterator[Callable[[bytes], tuple[fl
         th = threading.Thread(target=loop.run_until_complete, args=(main(),), daemon=True)
         th.start()
         started.wait(10)
-        ws = connect(f"ws://127.0.0.1:{box['port']}", compression=None, max_size=None)
-
-        def send(p: bytes) -> tuple[float, float]:
-            t0 = time.perf_counter()
-            ws.send(p)
-            ws.recv()
-            return (time.perf_counter() - t0) * 1000.0, spent[-1]
         try:
-            yield send
+            with connect(f"ws://127.0.0.1:{box['port']}", compression=None, max_size=None) as ws:
+                def send(p: bytes) -> tuple[float, float]:
+                    t0 = time.perf_counter()
+                    ws.send(p)
+                    ws.recv()
+                    return (time.perf_counter() - t0) * 1000.0, spent[-1]
+                yield send
         finally:
-            ws.close()
             loop.call_soon_threadsafe(box["stop"].set_result, None)
             th.join(5)
     elif name == "zenoh":
