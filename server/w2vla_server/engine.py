@@ -415,8 +415,9 @@ class Engine:
     async def act_async(self, obs: Observation, timeout_s: float | None = None) -> ActionChunk:
         """Awaits the chunk; validation runs inline (cheap), inference on the worker thread.
 
-        The worker's completion wakes this coroutine with one `call_soon_threadsafe` (`asyncio.wrap_future` +
-        `wait_for` took two more loop iterations and a task: about 0.1 ms per request after inference, cold).
+        The worker's completion wakes this coroutine with one `call_soon_threadsafe` and the deadline is a
+        `call_later` on the same waiter (`asyncio.wrap_future` + `wait_for` chained two more futures through the
+        loop: chunk ready -> coroutine running measured 0.13 -> 0.11 ms p50 on the openpi transport, 2-core VM).
         """
         fut = self.submit(obs)
         timeout = self._timeout(timeout_s)
