@@ -29,10 +29,16 @@ ALLOWED_DTYPES = frozenset({"|u1", "|i1", "<u2", "<i2", "<i4", "<i8", "<f2", "<f
 MAX_TENSOR_BYTES = 64 * 1024 * 1024
 
 
-def encode_tensor(a: np.ndarray, out: Optional[pb.Tensor] = None) -> pb.Tensor:
+def _little_endian(a: np.ndarray) -> np.ndarray:
+    """`a` as an array in little-endian byte order (the wire's), converted only when it is not."""
     a = np.asarray(a)
     if a.dtype.byteorder == ">" or (a.dtype.byteorder == "=" and not np.little_endian):
         a = a.astype(a.dtype.newbyteorder("<"))
+    return a
+
+
+def encode_tensor(a: np.ndarray, out: Optional[pb.Tensor] = None) -> pb.Tensor:
+    a = _little_endian(a)
     t = out if out is not None else pb.Tensor()
     t.dtype = a.dtype.str
     del t.shape[:]
@@ -115,9 +121,7 @@ def _len_prefix(field_number: int, length: int) -> bytes:
 
 def _tensor_parts(a: np.ndarray) -> Tuple[List[Any], int]:
     """A serialized `Tensor` as buffers (the header, then a zero-copy view of the array) and its length."""
-    a = np.asarray(a)
-    if a.dtype.byteorder == ">" or (a.dtype.byteorder == "=" and not np.little_endian):
-        a = a.astype(a.dtype.newbyteorder("<"))
+    a = _little_endian(a)
     head = pb.Tensor(dtype=a.dtype.str, shape=a.shape).SerializeToString()
     if not a.nbytes:
         return [head], len(head)
@@ -225,11 +229,15 @@ def observation_from_dict(d: Mapping, *, session_id: str = "", step: int = 0, ti
 
 
 # ----------------------------------------------------------------------------------------------- chunk
-def encode_timings(t: StageTimings) -> pb.StageTimings:
-    return pb.StageTimings(queue_ms=t.queue_ms, preprocess_ms=t.preprocess_ms, vlm_ms=t.vlm_ms,
-                           wrist_encoder_ms=t.wrist_encoder_ms, predictor_adapter_ms=t.predictor_adapter_ms,
-                           action_head_ms=t.action_head_ms, postprocess_ms=t.postprocess_ms, total_ms=t.total_ms,
-                           batch_size=t.batch_size)
+def encode_timings(t: StageTimings, out: Optional[pb.StageTimings] = None) -> pb.StageTimings:
+    """The timings as a message; `out` (e.g. an `ActionChunk.timings` field) is filled in place."""
+    m = pb.StageTimings() if out is None else out
+    m.queue_ms, m.preprocess_ms, m.vlm_ms, m.wrist_encoder_ms = t.queue_ms, t.preprocess_ms, t.vlm_ms, \
+        t.wrist_encoder_ms
+    m.predictor_adapter_ms, m.action_head_ms, m.postprocess_ms = t.predictor_adapter_ms, t.action_head_ms, \
+        t.postprocess_ms
+    m.total_ms, m.batch_size = t.total_ms, t.batch_size
+    return m
 
 
 def decode_timings(m: pb.StageTimings) -> StageTimings:
@@ -244,12 +252,7 @@ def encode_chunk(c: ActionChunk, out: Optional[pb.ActionChunk] = None) -> pb.Act
     m = pb.ActionChunk() if out is None else out
     m.start_step, m.server_time = c.start_step, c.server_time
     m.session_id, m.request_id, m.session_recreated = c.session_id, c.request_id, c.session_recreated
-    t, mt = c.timings, m.timings
-    mt.queue_ms, mt.preprocess_ms, mt.vlm_ms, mt.wrist_encoder_ms = t.queue_ms, t.preprocess_ms, t.vlm_ms, \
-        t.wrist_encoder_ms
-    mt.predictor_adapter_ms, mt.action_head_ms, mt.postprocess_ms = t.predictor_adapter_ms, t.action_head_ms, \
-        t.postprocess_ms
-    mt.total_ms, mt.batch_size = t.total_ms, t.batch_size
+    encode_timings(c.timings, m.timings)
     encode_tensor(np.asarray(c.actions, dtype=np.float32), m.actions)
     return m
 
