@@ -204,6 +204,10 @@ class W2VLAClient:
             o = self._prepare(obs)
             enc = codec.encode_observation_parts(o)
             msg = enc.header  # session, step and RTC are set on the header; the tensors are encoded once
+            if not o.instruction and self.instruction:
+                msg.instruction = self.instruction
+            if not o.timestamp:
+                msg.timestamp = time.time()
             tr = self._transport
             send = enc if getattr(tr, "accepts_encoded", False) else None
 
@@ -248,8 +252,7 @@ class W2VLAClient:
                                       session_id=self._sid)
 
     def _finish(self, m: pb.ActionChunk, recreated: bool) -> ActionChunk:
-        chunk = codec.decode_chunk(m)
-        chunk = replace(chunk, actions=np.array(chunk.actions))  # writable, owned by the caller
+        chunk = codec.decode_chunk(m, writable=True)  # the actions a copy, writable, owned by the caller
         if recreated or chunk.session_recreated:
             self.sessions_recreated += 1
             if not recreated:
@@ -275,10 +278,6 @@ class W2VLAClient:
             o = obs
         else:
             o = codec.observation_from_dict(obs)
-        if not o.instruction and self.instruction:
-            o = replace(o, instruction=self.instruction)
-        if not o.timestamp:
-            o = replace(o, timestamp=time.time())
         if self.resize_images:
             o = self._resize(o)
         return o

@@ -47,22 +47,30 @@ def encode_tensor(a: np.ndarray, out: Optional[pb.Tensor] = None) -> pb.Tensor:
     return t
 
 
-def decode_tensor(t: pb.Tensor, field: str) -> np.ndarray:
-    """Tensor message -> read-only numpy array; raises InvalidObservationError naming `field`."""
+def decode_tensor(t: pb.Tensor, field: str, writable: bool = False) -> np.ndarray:
+    """Tensor message -> numpy array (read-only, or a writable copy); raises InvalidObservationError naming
+    `field`."""
     # Read the bytes field once: every `t.data` access builds a new bytes object, a copy of the whole payload
     # (about 40 us for a 224x224 image, more when glibc page-faults a fresh buffer; transport.md §1.3).
-    return tensor_from_wire(t.dtype, t.shape, t.data, field)
+    return tensor_from_wire(t.dtype, t.shape, t.data, field, writable)
 
 
-def tensor_from_wire(dtype: str, shape, data, field: str) -> np.ndarray:
-    """A tensor's fields (dtype string, shape, payload: bytes or a memoryview) -> read-only numpy array, validated
-    as `decode_tensor` does; the array is a view of `data`, no copy."""
-    if dtype not in ALLOWED_DTYPES:
+_DTYPES = {s: np.dtype(s) for s in ALLOWED_DTYPES}
+
+
+def tensor_from_wire(dtype: str, shape, data, field: str, writable: bool = False) -> np.ndarray:
+    """A tensor's fields (dtype string, shape, payload: bytes or a memoryview) -> numpy array, validated as
+    `decode_tensor` does: a read-only view of `data` (no copy), or with `writable` an array over one copy.
+
+    Written for the cold cache it runs in (after tens of ms of inference every numpy or protobuf call costs 10-50
+    us, 4-8x its hot cost): one dict lookup for the dtype, C builtins for the checks, one `np.ndarray` call."""
+    dt = _DTYPES.get(dtype) if isinstance(dtype, str) else None
+    if dt is None:
         raise errors.InvalidObservationError(
             f"{field}: expected dtype one of {sorted(ALLOWED_DTYPES)}, got {dtype!r}", field=field,
             expected=f"dtype in {sorted(ALLOWED_DTYPES)}", got=repr(dtype))
-    shape = tuple(int(s) for s in shape)
-    if any(s < 0 for s in shape):
+    shape = tuple(shape)  # ints (protobuf's repeated int64, or the server's wire decoder)
+    if shape and min(shape) < 0:
         raise errors.InvalidObservationError(f"{field}: expected a non-negative shape, got {shape}", field=field,
                                              expected="non-negative shape", got=str(shape))
     size = len(data)
@@ -70,13 +78,12 @@ def tensor_from_wire(dtype: str, shape, data, field: str) -> np.ndarray:
         raise errors.InvalidObservationError(f"{field}: expected at most {MAX_TENSOR_BYTES} bytes, got {size}",
                                              field=field, expected=f"<= {MAX_TENSOR_BYTES} bytes",
                                              got=f"{size} bytes")
-    dt = np.dtype(dtype)
     n = math.prod(shape)  # exact Python ints (np.prod costs ~15 us per call here)
     if n * dt.itemsize != size:
         raise errors.InvalidObservationError(
             f"{field}: expected {n * dt.itemsize} bytes for shape {shape} {dtype}, got {size}",
             field=field, expected=f"{n * dt.itemsize} bytes", got=f"{size} bytes")
-    return np.frombuffer(data, dtype=dt).reshape(shape)
+    return np.ndarray(shape, dt, bytearray(data) if writable else data)
 
 
 def _encode_map(d: Mapping[str, np.ndarray], out) -> None:
@@ -89,14 +96,11 @@ def _decode_map(m, field: str) -> Dict[str, np.ndarray]:
 
 
 # ----------------------------------------------------------------------------------------------- observation
-def encode_observation(obs: Observation) -> pb.Observation:
+def _header(obs: Observation) -> pb.Observation:
+    """The observation's message without its tensors."""
     m = pb.Observation(session_id=obs.session_id, step=int(obs.step), timestamp=float(obs.timestamp),
                        instruction=obs.instruction, stateless=obs.stateless,
                        observe_only=obs.observe_only)
-    _encode_map(obs.images, m.images)
-    if obs.state is not None:
-        encode_tensor(np.asarray(obs.state), m.state)
-    _encode_map(obs.wrist_history, m.wrist_history)
     if obs.rtc is not None:
         r = obs.rtc
         m.rtc.CopyFrom(pb.RTCRequest(delay_steps=r.delay_steps, executed_steps=r.executed_steps,
@@ -105,7 +109,21 @@ def encode_observation(obs: Observation) -> pb.Observation:
     return m
 
 
+def encode_observation(obs: Observation) -> pb.Observation:
+    m = _header(obs)
+    _encode_map(obs.images, m.images)
+    if obs.state is not None:
+        encode_tensor(np.asarray(obs.state), m.state)
+    _encode_map(obs.wrist_history, m.wrist_history)
+    return m
+
+
+_ONE_BYTE = [bytes((i,)) for i in range(0x80)]
+
+
 def _varint(n: int) -> bytes:
+    if n < 0x80:
+        return _ONE_BYTE[n]
     out = bytearray()
     while n > 0x7F:
         out.append((n & 0x7F) | 0x80)
@@ -119,23 +137,41 @@ def _len_prefix(field_number: int, length: int) -> bytes:
     return _varint((field_number << 3) | 2) + _varint(length)
 
 
-def _tensor_parts(a: np.ndarray) -> Tuple[List[Any], int]:
-    """A serialized `Tensor` as buffers (the header, then a zero-copy view of the array) and its length."""
+def _tensor_prefix(dtype: str, shape: Tuple[int, ...], nbytes: int) -> bytes:
+    """A serialized `Tensor` up to its data: dtype, packed shape, then the data field's tag and length."""
+    head = pb.Tensor(dtype=dtype, shape=shape).SerializeToString()
+    return head + _len_prefix(3, nbytes) if nbytes else head
+
+
+# (field number, map key or None, dtype, shape) -> the bytes before the tensor's data. A robot sends the same views
+# at the same sizes every step, so after the first step a tensor's framing is one dict lookup instead of building
+# and serializing a protobuf message per tensor (about 30 us each with caches cold from inference).
+_PREFIXES: Dict[Tuple[int, Optional[str], str, Tuple[int, ...]], bytes] = {}
+_MAX_PREFIXES = 256
+
+
+def _tensor_field_parts(field_number: int, key: Optional[str], a: np.ndarray) -> List[Any]:
+    """One tensor field of an Observation (a map entry when `key` is given, else a plain field) as [framing bytes,
+    zero-copy buffer of the array's data]."""
     a = _little_endian(a)
-    head = pb.Tensor(dtype=a.dtype.str, shape=a.shape).SerializeToString()
-    if not a.nbytes:
-        return [head], len(head)
-    data = np.ascontiguousarray(a).reshape(-1).view(np.uint8)
-    tag = _len_prefix(3, data.nbytes)
-    return [head, tag, data], len(head) + len(tag) + data.nbytes
-
-
-def _map_entry_parts(field_number: int, key: str, a: np.ndarray) -> List[Any]:
-    k = key.encode("utf-8")
-    key_field = _len_prefix(1, len(k)) + k
-    value, n = _tensor_parts(a)
-    value_tag = _len_prefix(2, n)
-    return [_len_prefix(field_number, len(key_field) + len(value_tag) + n), key_field, value_tag, *value]
+    dtype, shape, nbytes = a.dtype.str, a.shape, a.nbytes
+    if not a.flags.c_contiguous:
+        a = np.ascontiguousarray(a)  # (not for every array: it turns a 0-d array into a 1-d one)
+    k = (field_number, key, dtype, shape)
+    prefix = _PREFIXES.get(k)
+    if prefix is None:
+        value = _tensor_prefix(dtype, shape, nbytes)
+        n = len(value) + nbytes
+        if key is None:
+            prefix = _len_prefix(field_number, n) + value
+        else:
+            kb = key.encode("utf-8")
+            entry = _len_prefix(1, len(kb)) + kb + _len_prefix(2, n)
+            prefix = _len_prefix(field_number, len(entry) + n) + entry + value
+        if len(_PREFIXES) >= _MAX_PREFIXES:
+            _PREFIXES.clear()
+        _PREFIXES[k] = prefix
+    return [prefix, a] if nbytes else [prefix]
 
 
 class EncodedObservation:
@@ -165,18 +201,14 @@ class EncodedObservation:
 
 def encode_observation_parts(obs: Observation) -> EncodedObservation:
     """`encode_observation` for the wire: see `EncodedObservation`."""
-    header = encode_observation(Observation(images={}, instruction=obs.instruction, state=None,
-                                            session_id=obs.session_id, step=obs.step, timestamp=obs.timestamp,
-                                            stateless=obs.stateless, rtc=obs.rtc, observe_only=obs.observe_only))
     parts: List[Any] = []
     for k, v in obs.images.items():
-        parts += _map_entry_parts(4, k, v)
+        parts += _tensor_field_parts(4, k, v)
     if obs.state is not None:
-        value, n = _tensor_parts(np.asarray(obs.state))
-        parts += [_len_prefix(5, n), *value]
+        parts += _tensor_field_parts(5, None, obs.state)
     for k, v in obs.wrist_history.items():
-        parts += _map_entry_parts(7, k, v)
-    return EncodedObservation(header, parts)
+        parts += _tensor_field_parts(7, k, v)
+    return EncodedObservation(_header(obs), parts)
 
 
 def decode_observation(m: pb.Observation) -> Observation:
@@ -257,8 +289,9 @@ def encode_chunk(c: ActionChunk, out: Optional[pb.ActionChunk] = None) -> pb.Act
     return m
 
 
-def decode_chunk(m: pb.ActionChunk) -> ActionChunk:
-    actions = decode_tensor(m.actions, "actions")
+def decode_chunk(m: pb.ActionChunk, writable: bool = False) -> ActionChunk:
+    """The chunk; its actions a read-only view of the message's bytes, or with `writable` the caller's own copy."""
+    actions = decode_tensor(m.actions, "actions", writable)
     if actions.ndim != 2:
         raise errors.InferenceError(f"actions: expected a (H, A) array from the server, got shape {actions.shape}")
     return ActionChunk(actions=actions, start_step=m.start_step, timings=decode_timings(m.timings),
