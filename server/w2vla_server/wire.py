@@ -35,16 +35,27 @@ class _NotCanonical(ValueError):
     """The fast path cannot decode this message exactly; the protobuf path will."""
 
 
-def _skip(b: memoryview, i: int, end: int, wire_type: int) -> int:
+def _varint(d: bytes, i: int, end: int) -> tuple[int, int]:
+    """(value, next index) of the varint at d[i], read no further than `end`: a tag or a length, nearly always one
+    byte (every field number here is < 16), which is read inline; longer ones go through `read_varint`."""
+    if i >= end:
+        raise _NotCanonical
+    c = d[i]
+    if c < 0x80:
+        return c, i + 1
+    return read_varint(d, i, end)
+
+
+def _skip(d: bytes, i: int, end: int, wire_type: int) -> int:
     """Index after a field's value of this wire type."""
     if wire_type == 0:
-        return read_varint(b, i, end)[1]
+        return read_varint(d, i, end)[1]
     if wire_type == 1:
         j = i + 8
     elif wire_type == 5:
         j = i + 4
     elif wire_type == 2:
-        n, i = read_varint(b, i, end)
+        n, i = _varint(d, i, end)
         j = i + n
     else:
         raise _NotCanonical
@@ -57,65 +68,65 @@ def _int64(v: int) -> int:
     return v - (1 << 64) if v >= 1 << 63 else v
 
 
-def _tensor(b: memoryview, i: int, end: int) -> tuple[str, list[int], Any]:
-    """(dtype, shape, data view) of a serialized Tensor in b[i:end]."""
+def _tensor(d: bytes, mv: memoryview, i: int, end: int) -> tuple[str, list[int], Any]:
+    """(dtype, shape, data view) of a serialized Tensor in d[i:end]."""
     dtype: str | None = None
     data: Any = None
     shape: list[int] = []
     while i < end:
-        tag, i = read_varint(b, i, end)
+        tag, i = _varint(d, i, end)
         num, wt = tag >> 3, tag & 7
         if num == 1 and wt == 2 and dtype is None:
-            n, i = read_varint(b, i, end)
+            n, i = _varint(d, i, end)
             if i + n > end:
                 raise _NotCanonical
             try:
-                dtype = bytes(b[i:i + n]).decode("utf-8")
+                dtype = d[i:i + n].decode("utf-8")
             except UnicodeDecodeError:
                 raise _NotCanonical from None
             i += n
         elif num == 2 and wt == 2:  # packed shape (what protobuf writes)
-            n, i = read_varint(b, i, end)
+            n, i = _varint(d, i, end)
             stop = i + n
             if stop > end:
                 raise _NotCanonical
             while i < stop:
-                v, i = read_varint(b, i, stop)
+                v, i = _varint(d, i, stop)
                 shape.append(_int64(v))
         elif num == 2 and wt == 0:  # unpacked shape (also valid protobuf)
-            v, i = read_varint(b, i, end)
+            v, i = read_varint(d, i, end)
             shape.append(_int64(v))
         elif num == 3 and wt == 2 and data is None:
-            n, i = read_varint(b, i, end)
+            n, i = _varint(d, i, end)
             if i + n > end:
                 raise _NotCanonical
-            data = b[i:i + n]
+            data = mv[i:i + n]
             i += n
         elif num in (1, 2, 3):
             raise _NotCanonical  # a repeated singular field or a wrong wire type
         else:
-            i = _skip(b, i, end, wt)  # unknown field: protobuf ignores it too
-    return dtype or "", shape, (b[0:0] if data is None else data)
+            i = _skip(d, i, end, wt)  # unknown field: protobuf ignores it too
+    return dtype or "", shape, (mv[0:0] if data is None else data)
 
 
-def _map_entry(b: memoryview, i: int, end: int) -> tuple[str, tuple[str, list[int], Any]]:
+def _map_entry(d: bytes, mv: memoryview, i: int, end: int) -> tuple[str, tuple[str, list[int], Any]]:
     key: str | None = None
     value = None
     while i < end:
-        tag, i = read_varint(b, i, end)
+        tag, i = _varint(d, i, end)
         num, wt = tag >> 3, tag & 7
         if wt != 2 or num not in (1, 2):
             raise _NotCanonical
-        n, i = read_varint(b, i, end)
+        n, i = _varint(d, i, end)
         if i + n > end:
             raise _NotCanonical
         if num == 1 and key is None:
             try:
-                key = bytes(b[i:i + n]).decode("utf-8")
+                key = d[i:i + n].decode("utf-8")
             except UnicodeDecodeError:
                 raise _NotCanonical from None
         elif num == 2 and value is None:
-            value = _tensor(b, i, i + n)
+            value = _tensor(d, mv, i, i + n)
         else:
             raise _NotCanonical
         i += n
@@ -125,33 +136,37 @@ def _map_entry(b: memoryview, i: int, end: int) -> tuple[str, tuple[str, list[in
 
 
 def _split(data: bytes) -> tuple[bytes, dict, Any, dict]:
-    """(the other fields' bytes, images, state, wrist history) with tensors as (dtype, shape, view)."""
-    b = memoryview(data)
-    end = len(b)
+    """(the other fields' bytes, images, state, wrist history) with tensors as (dtype, shape, view).
+
+    Tags and lengths are read from `data` itself (indexing bytes is cheaper than indexing a memoryview); only the
+    tensors' payloads are sliced out of the memoryview, so that they stay views."""
+    d = data if isinstance(data, bytes) else bytes(data)
+    mv = memoryview(data)
+    end = len(d)
     rest: list[Any] = []
     maps: dict[int, dict[str, Any]] = {_IMAGES: {}, _WRIST: {}}
     state = None
     i = 0
     while i < end:
         start = i
-        tag, i = read_varint(b, i, end)
+        tag, i = _varint(d, i, end)
         num, wt = tag >> 3, tag & 7
         if num not in _TENSOR_FIELDS:
-            i = _skip(b, i, end, wt)
-            rest.append(b[start:i])
+            i = _skip(d, i, end, wt)
+            rest.append(d[start:i])
             continue
         if wt != 2:
             raise _NotCanonical
-        n, i = read_varint(b, i, end)
+        n, i = _varint(d, i, end)
         stop = i + n
         if stop > end:
             raise _NotCanonical
         if num == _STATE:
             if state is not None:
                 raise _NotCanonical  # protobuf would merge the two
-            state = _tensor(b, i, stop)
+            state = _tensor(d, mv, i, stop)
         else:
-            key, value = _map_entry(b, i, stop)
+            key, value = _map_entry(d, mv, i, stop)
             if key in maps[num]:
                 raise _NotCanonical  # the last one wins in protobuf
             maps[num][key] = value
