@@ -156,12 +156,15 @@ class _ActStream:
     """One bidirectional `Stream` call: `act` writes one observation and reads its reply.
 
     grpc's sync client consumes the request iterator on its own thread, so requests go through a queue; the reply
-    is read on the caller's thread. A watchdog thread (one per stream; it wakes every `WATCHDOG_POLL_S`) cancels
-    the call when a step outlives its deadline; the stream is then `broken`, and the transport closes it (ending
-    both threads) and opens a new one on the next act.
+    is read on the caller's thread. A watchdog thread (one per stream) cancels the call when a step outlives its
+    deadline; the stream is then `broken`, and the transport closes it (ending both threads) and opens a new one
+    on the next act. The watchdog sleeps until the earliest deadline it may have to enforce (a step's, or
+    `IDLE_WAKE_S` when none is in flight) and is woken early only when a step's deadline comes before that: with
+    the same timeout every step, about once per timeout. (It used to poll every 20 ms: 50 wake-ups a second, each
+    one taking the GIL from the control loop's process.)
     """
 
-    WATCHDOG_POLL_S = 0.02  # how late past its deadline a hung step is cancelled, at most
+    IDLE_WAKE_S = 10.0
 
     def __init__(self, channel: grpc.Channel, md) -> None:
         self._requests: "queue.SimpleQueue[Any]" = queue.SimpleQueue()
@@ -174,21 +177,33 @@ class _ActStream:
         self._deadline: Optional[Tuple[int, float]] = None
         self._steps = 0
         self._expired = False
-        self._done = threading.Event()
+        self._closed = False
+        self._cv = threading.Condition(threading.Lock())
+        self._wake_at = float("inf")  # when the watchdog will look next (under _cv)
         self._watchdog = threading.Thread(target=self._watch, name="w2vla-grpc-stream-watchdog", daemon=True)
         self._watchdog.start()
 
     def _watch(self) -> None:
-        while not self._done.wait(self.WATCHDOG_POLL_S):
-            d = self._deadline
-            if d is not None and time.monotonic() > d[1] and self._deadline is d:
-                self._expired = True
-                self._call.cancel()
-                return
+        with self._cv:
+            while not self._closed:
+                now = time.monotonic()
+                d = self._deadline
+                if d is not None and now > d[1] and self._deadline is d:
+                    self._expired = True
+                    self._call.cancel()
+                    return
+                self._wake_at = d[1] if d is not None else now + self.IDLE_WAKE_S
+                self._cv.wait(max(0.0, self._wake_at - now) + 0.001)
+
+    def _set_deadline(self, d: Optional[Tuple[int, float]]) -> None:
+        with self._cv:
+            self._deadline = d
+            if d is not None and d[1] < self._wake_at:
+                self._cv.notify()
 
     def act(self, obs: pb.Observation, timeout_s: float) -> pb.ActionChunk:
         self._steps += 1
-        self._deadline = (self._steps, time.monotonic() + float(timeout_s))
+        self._set_deadline((self._steps, time.monotonic() + float(timeout_s)))
         try:
             # Serialized here, not on grpc's request thread: an EncodedObservation holds views of the caller's
             # arrays, which must not be read after this call returns (a step that outlives its deadline).
@@ -204,7 +219,7 @@ class _ActStream:
                     from None
             raise error_from_rpc(e) from None
         finally:
-            self._deadline = None
+            self._deadline = None  # no wake-up needed: the watchdog finds no step in flight when it looks
         if reply.HasField("error"):
             from w2vla_client import codec
 
@@ -213,6 +228,8 @@ class _ActStream:
 
     def close(self) -> None:
         self.broken = True
-        self._done.set()
+        with self._cv:
+            self._closed = True
+            self._cv.notify()
         self._requests.put(_END)
         self._call.cancel()
