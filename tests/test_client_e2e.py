@@ -5,6 +5,7 @@ and the real-time controller (crossfade and RTC) on top of the client."""
 from __future__ import annotations
 
 import importlib.util
+import os
 import threading
 import time
 
@@ -249,7 +250,8 @@ def test_grpc_stream_deadline_cancels_the_call_and_the_next_act_opens_a_new_one(
         t0 = time.perf_counter()
         with pytest.raises(errors.DeadlineExceededError):
             c.act({"images": imgs, "state": state}, timeout_s=0.001)
-        # The watchdog cancels within its poll interval, not after the server's own 30 s request timeout.
+        # The watchdog, woken for a deadline earlier than the one it slept toward, cancels at that deadline, not
+        # after the server's own 30 s request timeout.
         assert time.perf_counter() - t0 < 2.0
         assert first.broken
         ch = c.act({"images": imgs, "state": state})
@@ -257,6 +259,29 @@ def test_grpc_stream_deadline_cancels_the_call_and_the_next_act_opens_a_new_one(
         assert c.transport._stream is not first and not c.transport._stream.broken
         first._watchdog.join(timeout=2.0)  # the broken stream was closed: its watchdog is gone
         assert not first._watchdog.is_alive()
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/task"), reason="needs Linux /proc")
+def test_grpc_stream_watchdog_does_not_poll(srv):
+    """Between steps and during one the watchdog sleeps toward a deadline (it used to wake every 20 ms)."""
+    md = srv.metadata
+    imgs = camera_frames(md, scale=1)
+    state = np.zeros(md.state_dim, np.float32)
+    with make_client(srv, "grpc") as c:
+        c.act({"images": imgs, "state": state})
+        nid = c.transport._stream._watchdog.native_id
+
+        def switches() -> int:
+            with open(f"/proc/self/task/{nid}/status") as f:
+                return int(f.read().split("voluntary_ctxt_switches:")[1].split()[0])
+
+        before = switches()
+        t_end = time.monotonic() + 1.0
+        while time.monotonic() < t_end:  # steps back to back, then idle
+            c.act({"images": imgs, "state": state})
+        time.sleep(0.3)
+        assert switches() - before <= 3
+        assert c.act({"images": imgs, "state": state}, timeout_s=5.0).start_step > 1
 
 
 def test_grpc_unary_mode_sends_act_calls(srv):
