@@ -115,13 +115,32 @@ def _release(waiter: asyncio.Future) -> None:
         waiter.set_result(None)
 
 
+def _unlock(fut: "_ChunkFuture") -> None:
+    fut._done_lock.release()
+
+
 class _ChunkFuture(concurrent.futures.Future):
-    """A Future that knows its request id (for logs and typed errors)."""
+    """A Future that knows its request id (for logs and typed errors).
+
+    `wait_done` blocks on a plain lock that the future's first done-callback releases: the worker's completion then
+    wakes the waiting thread once. `Future.result(timeout)` waits on the future's Condition instead, and the woken
+    thread then has to take the Condition's lock, which the worker still holds while it notifies (a second
+    wake-up, on the critical path of every reply)."""
 
     def __init__(self, request_id: str, session_id: str) -> None:
         super().__init__()
         self.request_id = request_id
         self.session_id = session_id
+        self._done_lock = threading.Lock()
+        self._done_lock.acquire()
+        self.add_done_callback(_unlock)
+
+    def wait_done(self, timeout: float | None) -> bool:
+        """True once the future is done (result, exception or cancelled); False after `timeout` seconds."""
+        if self._done_lock.acquire(timeout=-1 if timeout is None else max(0.0, timeout)):
+            self._done_lock.release()
+            return True
+        return False
 
 
 @dataclass
@@ -505,6 +524,9 @@ class Engine:
         """Wait for a future from `submit`; DeadlineExceededError after the timeout (the request is cancelled)."""
         timeout = self._timeout(timeout_s)
         try:
+            if isinstance(fut, _ChunkFuture):
+                fut.wait_done(timeout)
+                return fut.result(0)  # TimeoutError when still not done
             return fut.result(timeout)
         except concurrent.futures.TimeoutError:
             if fut.cancel():
