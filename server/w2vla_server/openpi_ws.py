@@ -89,6 +89,9 @@ DEFAULT_KEY_MAP: dict[str, str | None] = {
 _RESERVED = ("state", "instruction")
 _VIEW_FIELD = re.compile(r"^images\['(.+)'\]")
 _NUMERIC_KINDS = "biuf"
+# dtype strings seen in frames -> np.dtype (numeric ones only, at most 64): `np.dtype(str)` costs ~15 us per array
+# with caches cold from inference, a dict lookup a fraction of that.
+_DTYPE_CACHE: dict[str, np.dtype] = {}
 
 
 # ----------------------------------------------------------------------------------------------- msgpack-numpy
@@ -114,14 +117,19 @@ def unpack_array(obj: dict) -> Any:
     """msgpack `object_hook`: openpi's array maps -> read-only numpy views, validated (no object dtypes)."""
     if b"__ndarray__" in obj:
         try:
-            dt = np.dtype(obj[b"dtype"])
+            spec = obj[b"dtype"]
+            dt = _DTYPE_CACHE.get(spec) if isinstance(spec, str) else None
+            if dt is None:
+                dt = np.dtype(spec)
+                if isinstance(spec, str) and dt.kind in _NUMERIC_KINDS and len(_DTYPE_CACHE) < 64:
+                    _DTYPE_CACHE[spec] = dt
             shape = tuple(int(s) for s in obj[b"shape"])
             data = obj[b"data"]
         except Exception:  # noqa: BLE001 - whatever the peer put there, it is not an array
             return BadArray("an __ndarray__ map without a valid dtype, shape and data")
         if dt.kind not in _NUMERIC_KINDS:
             return BadArray(f"a numeric dtype, got {dt.str!r}")
-        if not isinstance(data, bytes) or any(s < 0 for s in shape):
+        if not isinstance(data, bytes) or (shape and min(shape) < 0):
             return BadArray(f"raw bytes and a non-negative shape, got shape {shape}")
         n = math.prod(shape) * dt.itemsize  # exact Python ints; np.prod costs ~15 us per call
         if n != len(data):
