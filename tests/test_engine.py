@@ -322,3 +322,19 @@ def test_observe_only_extends_history_without_inference(engine):
         engine.act(dataclasses.replace(obs[-1], observe_only=True))
     with pytest.raises(InvalidObservationError, match="observe_only"):
         engine.act(dataclasses.replace(make_observation(md, "", 0, stateless=True), observe_only=True))
+
+
+def test_chunk_future_wait_done_wakes_on_every_way_of_finishing():
+    from w2vla_server.engine import _ChunkFuture
+
+    f = _ChunkFuture("r", "s")
+    t0 = time.perf_counter()
+    assert not f.wait_done(0.05) and time.perf_counter() - t0 >= 0.04  # pending: times out
+    threading.Timer(0.05, f.set_result, args=("chunk",)).start()
+    assert f.wait_done(5.0) and f.result(0) == "chunk"
+    assert f.wait_done(0)  # stays done for any later waiter
+    g = _ChunkFuture("r", "s")
+    g.set_exception(ValueError("x"))
+    assert g.wait_done(0) and isinstance(g.exception(0), ValueError)
+    h = _ChunkFuture("r", "s")
+    assert h.cancel() and h.wait_done(0)
