@@ -297,3 +297,20 @@ def test_idle_workers_sleep_until_a_query_comes(server):
     time.sleep(1.0)
     woke = sum(_voluntary_switches(n) - c for n, c in before.items())
     assert woke <= 4, f"16 idle workers woke {woke} times in 1 s"
+
+
+def test_a_service_never_stopped_does_not_keep_the_process_alive(tmp_path):
+    """Python joins non-daemon threads before atexit handlers run: the service must start none (a test server that
+    is stopped at exit hung the suite when zenoh ran our callback on a thread of its own)."""
+    import subprocess
+    import sys
+
+    script = tmp_path / "leak.py"
+    script.write_text("from test_http_fake_engine import FakeEngine\n"
+                      "from w2vla_server.zenoh_service import serve_zenoh\n"
+                      "h = serve_zenoh(FakeEngine(), ['tcp/127.0.0.1:0'], 'leak/w2vla')\n"
+                      "print('serving', flush=True)\n")
+    tests_dir = str(__import__("pathlib").Path(__file__).parent)
+    r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=60,
+                       env={**__import__("os").environ, "PYTHONPATH": tests_dir})
+    assert r.returncode == 0 and "serving" in r.stdout, r.stderr[-2000:]

@@ -27,7 +27,7 @@ id), encoding `application/protobuf;w2vla.v1.Error`. With a token, each query mu
 `Bearer <token>` (or the bare token). An optional selector parameter bounds one act call:
 `w2vla/act?timeout_s=0.5`.
 
-Threads: one queryable on `<prefix>/**` whose callback (on zenoh's own threads) only puts the query on a
+Threads: one queryable on `<prefix>/**` whose callback (on zenoh's network thread) only puts the query on a
 `queue.SimpleQueue` (at most `MAX_QUEUED` waiting, more get RESOURCE_EXHAUSTED), served by a pool of our own worker
 threads (`workers`, default 16) that all take from it. Not zenoh's FIFO channel: a thread blocked in its `recv()`
 wakes 10 times a second, so 16 idle workers took the GIL 160 times a second and slowed every transport of the
@@ -109,6 +109,19 @@ def zenoh_config(mode: str = "peer", listen: Iterable[str] = (), connect: Iterab
     return c
 
 
+def _direct_callback(fn):
+    """`fn` as a zenoh callback run on zenoh's own network thread (`indirect=False`; marked unstable in zenoh 1.10).
+
+    The default (`indirect=True`) runs callbacks on a Python thread that zenoh starts, one thread hop more, and that
+    thread is not a daemon: a handle never stopped (a server a test leaves for `atexit`) then keeps the interpreter
+    from exiting, since Python joins such threads before it runs atexit handlers. `fn` only enqueues, so running it
+    on the network thread is safe. Falls back to the default where the keyword is gone."""
+    try:
+        return zenoh.handlers.Callback(fn, indirect=False)
+    except TypeError:  # pragma: no cover - a zenoh without the unstable keyword
+        return fn
+
+
 class ZenohHandle:
     """A running Zenoh service: `.port` (of the first listen endpoint), `.endpoints`, `.prefix`, `.stats`,
     `.stop(timeout_s)` (finishes in-flight act queries first, then undeclares and closes the session)."""
@@ -130,7 +143,7 @@ class ZenohHandle:
         self._lock = threading.Lock()
         self._stopped = False
         self._queries: queue.SimpleQueue = queue.SimpleQueue()
-        self._queryable = session.declare_queryable(f"{prefix}/**", self._enqueue)
+        self._queryable = session.declare_queryable(f"{prefix}/**", _direct_callback(self._enqueue))
         self._workers = [threading.Thread(target=self._serve, name=f"w2vla-zenoh-{self.port}-{i}", daemon=True)
                          for i in range(workers)]
         for t in self._workers:
