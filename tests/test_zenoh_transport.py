@@ -272,36 +272,10 @@ def test_stop_finishes_in_flight_queries():
         s.close()
 
 
-def test_a_full_queue_refuses_with_resource_exhausted(monkeypatch, zsession, engine):
-    from w2vla_server import zenoh_service
-
-    monkeypatch.setattr(zenoh_service, "MAX_QUEUED", 0)  # every query finds the queue "full"
-    ok, e = query(zsession, "metadata")
-    assert not ok and e.code == "RESOURCE_EXHAUSTED" and e.field == "queue"
-    monkeypatch.undo()
-    assert query(zsession, "metadata")[0]  # and the service goes on serving
-
-
-def _voluntary_switches(native_id: int) -> int:
-    with open(f"/proc/self/task/{native_id}/status") as f:
-        return int(f.read().split("voluntary_ctxt_switches:")[1].split()[0])
-
-
-@pytest.mark.skipif(not hasattr(threading.Thread, "native_id") or not __import__("os").path.exists("/proc/self/task"),
-                    reason="needs Linux /proc")
-def test_idle_workers_sleep_until_a_query_comes(server):
-    """zenoh's FIFO channel woke each blocked worker 10 times a second; the workers now block on a SimpleQueue."""
-    workers = [t for t in threading.enumerate() if t.name.startswith(f"w2vla-zenoh-{server[1].port}-")]
-    assert len(workers) == 16
-    before = {t.native_id: _voluntary_switches(t.native_id) for t in workers}
-    time.sleep(1.0)
-    woke = sum(_voluntary_switches(n) - c for n, c in before.items())
-    assert woke <= 4, f"16 idle workers woke {woke} times in 1 s"
-
-
 def test_a_service_never_stopped_does_not_keep_the_process_alive(tmp_path):
     """Python joins non-daemon threads before atexit handlers run: the service must start none (a test server that
-    is stopped at exit hung the suite when zenoh ran our callback on a thread of its own)."""
+    is stopped at exit hung the suite when a zenoh callback queryable, which runs callbacks on a non-daemon thread
+    of zenoh's, replaced the FIFO channel for a while)."""
     import subprocess
     import sys
 

@@ -27,11 +27,8 @@ id), encoding `application/protobuf;w2vla.v1.Error`. With a token, each query mu
 `Bearer <token>` (or the bare token). An optional selector parameter bounds one act call:
 `w2vla/act?timeout_s=0.5`.
 
-Threads: one queryable on `<prefix>/**` whose callback (on zenoh's network thread) only puts the query on a
-`queue.SimpleQueue` (at most `MAX_QUEUED` waiting, more get RESOURCE_EXHAUSTED), served by a pool of our own worker
-threads (`workers`, default 16) that all take from it. Not zenoh's FIFO channel: a thread blocked in its `recv()`
-wakes 10 times a second, so 16 idle workers took the GIL 160 times a second and slowed every transport of the
-server by about 0.1 ms per request; a thread blocked on the SimpleQueue sleeps until a query comes. A worker answers its query itself,
+Threads: one queryable on `<prefix>/**` with zenoh's FIFO channel (zenoh's own threads only enqueue), served by
+a pool of our own worker threads (`workers`, default 16) that all take from it. A worker answers its query itself,
 blocking on `engine.act` for `act` (inference runs on the engine's worker; concurrent robots are batched there),
 so zenoh's threads never wait for inference. No asyncio loop here: each extra thread hop measured ~0.1 ms on this
 machine (callback 0.20-0.26 ms, FIFO + own thread 0.31-0.33 ms, + an asyncio loop hop 0.40-0.43 ms, 301 KB raw
@@ -50,7 +47,6 @@ from __future__ import annotations
 
 import json
 import logging
-import queue
 import re
 import socket
 import threading
@@ -71,7 +67,6 @@ except ImportError as _e:  # pragma: no cover - depends on the install
 log = logging.getLogger("w2vla_server.zenoh")
 
 DEFAULT_MAX_MESSAGE_BYTES = 32 * 1024 * 1024  # as ServerConfig.max_message_bytes
-MAX_QUEUED = 1024  # queries waiting for a worker; more are refused with RESOURCE_EXHAUSTED
 KEYS = ("act", "metadata", "sessions/create", "sessions/reset", "sessions/close", "health", "metrics")
 _PORT0 = re.compile(r"^(tcp|udp|tls|quic)/(.+):0$")
 _ERR_ENCODING = zenoh.Encoding.APPLICATION_PROTOBUF.with_schema("w2vla.v1.Error")
@@ -109,19 +104,6 @@ def zenoh_config(mode: str = "peer", listen: Iterable[str] = (), connect: Iterab
     return c
 
 
-def _direct_callback(fn):
-    """`fn` as a zenoh callback run on zenoh's own network thread (`indirect=False`; marked unstable in zenoh 1.10).
-
-    The default (`indirect=True`) runs callbacks on a Python thread that zenoh starts, one thread hop more, and that
-    thread is not a daemon: a handle never stopped (a server a test leaves for `atexit`) then keeps the interpreter
-    from exiting, since Python joins such threads before it runs atexit handlers. `fn` only enqueues, so running it
-    on the network thread is safe. Falls back to the default where the keyword is gone."""
-    try:
-        return zenoh.handlers.Callback(fn, indirect=False)
-    except TypeError:  # pragma: no cover - a zenoh without the unstable keyword
-        return fn
-
-
 class ZenohHandle:
     """A running Zenoh service: `.port` (of the first listen endpoint), `.endpoints`, `.prefix`, `.stats`,
     `.stop(timeout_s)` (finishes in-flight act queries first, then undeclares and closes the session)."""
@@ -142,8 +124,8 @@ class ZenohHandle:
         self._draining = False
         self._lock = threading.Lock()
         self._stopped = False
-        self._queries: queue.SimpleQueue = queue.SimpleQueue()
-        self._queryable = session.declare_queryable(f"{prefix}/**", _direct_callback(self._enqueue))
+        self._queryable = session.declare_queryable(f"{prefix}/**", zenoh.handlers.FifoChannel(1024))
+        self._rx = self._queryable.handler
         self._workers = [threading.Thread(target=self._serve, name=f"w2vla-zenoh-{self.port}-{i}", daemon=True)
                          for i in range(workers)]
         for t in self._workers:
@@ -154,23 +136,18 @@ class ZenohHandle:
         return f"zenoh:{','.join(self.endpoints)} prefix {self.prefix}"
 
     # ------------------------------------------------------------------ threads
-    def _enqueue(self, query) -> None:
-        """zenoh's callback (on a zenoh thread): hand the query to our workers, or refuse it when too many wait."""
-        if self._queries.qsize() >= MAX_QUEUED:
-            self._reply_err(query, errors.ResourceExhaustedError(
-                f"queue: at most {MAX_QUEUED} zenoh queries may wait, the queue is full; retry later",
-                field="queue", expected=f"<= {MAX_QUEUED} queued", got=f"{MAX_QUEUED + 1}"))
-            return
-        self._queries.put(query)
-
     def _serve(self) -> None:
-        """One of the worker threads that all take queries from the one queue (zenoh's own threads only enqueue);
-        each answers its query, blocking on `engine.act` for act (concurrent ones batch)."""
+        """One of the worker threads that all take queries from the one FIFO channel (zenoh's own threads only
+        enqueue); each answers its query, blocking on `engine.act` for act (concurrent ones batch)."""
         n = len(self.prefix) + 1
         while True:
-            query = self._queries.get()
-            if query is None:  # stop()
+            try:
+                query = self._rx.recv()
+            except zenoh.ZError:  # undeclared / session closed
                 return
+            except Exception:  # pragma: no cover - never seen; keep serving
+                log.exception("zenoh receive failed")
+                continue
             key = str(query.key_expr)
             name = key[n:] if key.startswith(self.prefix + "/") else ""
             try:
@@ -292,8 +269,6 @@ class ZenohHandle:
             self._queryable.undeclare()
         except Exception:  # pragma: no cover
             log.debug("undeclare failed", exc_info=True)
-        for _ in self._workers:
-            self._queries.put(None)
         for t in self._workers:
             t.join(max(0.1, deadline - time.monotonic()))
         try:
