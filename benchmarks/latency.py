@@ -13,11 +13,12 @@ What it measures (benchmarks/README.md explains every number):
    `--chunks` chunks after `--warmup` warm-up ones; p50/p90/p99 per stage and for the whole chunk.
    Action generation rate = chunk length / p50 chunk latency (SPEC §5); the run passes when it is > 80 Hz.
 2. **Per transport** (gRPC, HTTP, Zenoh, openpi websocket), against a server this script starts in process on
-   127.0.0.1 (port 0) with the production transports (`w2vla_server.cli.start_transports`): one session, back to
-   back, the same observation through the client and through `engine.act` in process, interleaved so both see the
-   same machine load. Round trip p50/p90/p99, and the overhead = round trip minus the server's own
-   receipt-to-chunk time for that request (the reply's `StageTimings.total_ms`), compared with the loopback floors
-   of shared/reference/transport.md §2. The difference of the round-trip and in-process p50s is reported too.
+   127.0.0.1 (port 0) with the production transports (`w2vla_server.cli.start_transports`): one session, requests
+   back to back, the same observation through `engine.act` in process first (`--baseline separate`, the default;
+   `interleaved` puts one in-process act before each request instead). Round trip p50/p90/p99, and the overhead =
+   round trip minus the server's own receipt-to-chunk time for that request (the reply's `StageTimings.total_ms`),
+   compared with the loopback floors of shared/reference/transport.md §2 and with 1 ms. The difference of the
+   round-trip and in-process p50s is reported too.
 3. **Sessions in parallel** (`--sessions 1,4,8`): that many robots, one thread and one session each, back to back
    against a server with the default batching (`ServerConfig.max_batch`, `max_wait_ms`): throughput in chunks/s and
    actions/s, latency, and the mean batch size the replies' timings report.
@@ -172,6 +173,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--compile", action="store_true",
                     help="torch.compile the action head's velocity field (CUDA: mode reduce-overhead = CUDA graphs "
                          "of the integration step; CPU: inductor default); falls back to eager with a note")
+    ap.add_argument("--baseline", default="separate", choices=("separate", "interleaved"),
+                    help="the in-process acts per transport: a separate block, then the requests back to back "
+                         "(default), or one before each request")
     ap.add_argument("--no-bare", action="store_true",
                     help="skip the bare-transport baselines (a minimal gRPC / websocket / Zenoh server that spends "
                          "the same compute per request and replies 200 bytes: the transport's own overhead here)")
@@ -671,15 +675,32 @@ def run_bare(name: str, payload_bytes: int, work_s: float, chunks: int, warmup: 
 
 
 def run_transport(name: str, handle: Any, engine: Any, cfg: Any, md: Any, images: dict, state: Any,
-                  instruction: str, chunks: int, warmup: int) -> dict[str, Any]:
-    """Back to back, one session: per request round trip, server total, and an interleaved in-process act."""
+                  instruction: str, chunks: int, warmup: int, baseline: str = "separate") -> dict[str, Any]:
+    """One session: per request round trip and server total, and the in-process `engine.act` on the same input.
+
+    `baseline="separate"`: the in-process acts run first as their own block, then the transport's requests back to
+    back (each sent as soon as the previous reply is decoded: the SPEC's measurement). `"interleaved"`: each
+    request follows an in-process act, so both see the same load, and every request starts with caches cold from
+    35 ms of inference (closer to a paced robot than to back to back)."""
+    if baseline not in ("separate", "interleaved"):
+        raise ValueError(f"baseline: expected 'separate' or 'interleaved', got {baseline!r}")
     client = make_client(name, handle, engine, cfg, md)
     base = InprocClient(engine)
     rt, server, inproc = [], [], []
+
+    def inproc_act(i: int) -> None:
+        t0 = time.perf_counter()
+        base.act(images, state, instruction)
+        if i >= warmup:
+            inproc.append(1000 * (time.perf_counter() - t0))
+
     try:
+        if baseline == "separate":
+            for i in range(warmup + chunks):
+                inproc_act(i)
         for i in range(warmup + chunks):
-            t0 = time.perf_counter()
-            base.act(images, state, instruction)
+            if baseline == "interleaved":
+                inproc_act(i)
             t1 = time.perf_counter()
             actions, server_ms, _ = client.act(images, state, instruction)
             t2 = time.perf_counter()
@@ -687,7 +708,6 @@ def run_transport(name: str, handle: Any, engine: Any, cfg: Any, md: Any, images
                 raise RuntimeError(f"{name}: expected a ({md.action_horizon}, {md.action_dim}) chunk, "
                                    f"got {actions.shape}")
             if i >= warmup:
-                inproc.append(1000 * (t1 - t0))
                 rt.append(1000 * (t2 - t1))
                 server.append(float("nan") if server_ms is None else server_ms)
     finally:
@@ -703,6 +723,8 @@ def run_transport(name: str, handle: Any, engine: Any, cfg: Any, md: Any, images
     lo, hi, row = FLOORS_MS[name]
     out["floor_ms"] = {"lo": lo, "hi": hi, "row": row}
     out["within_1ms_of_floor"] = bool(out["overhead_ms"] <= hi + 1.0) if math.isfinite(out["overhead_ms"]) else None
+    out["overhead_le_1ms"] = bool(out["overhead_ms"] <= 1.0) if math.isfinite(out["overhead_ms"]) else None
+    out["baseline"] = baseline
     return out
 
 
@@ -795,11 +817,13 @@ def table(res: dict[str, Any]) -> str:
              f"{'YES' if res['verified_80hz'] else 'NO'}")
     if res["transports"]:
         L.append("")
-        L.append(f"Transports: 1 session back to back, payload {res['payload']['desc']}, in-process engine.act "
-                 f"interleaved (server max_wait_ms 0)")
+        how = ("each request after an in-process engine.act" if res.get("baseline") == "interleaved"
+               else "the in-process engine.act block first")
+        L.append(f"Transports: 1 session back to back, payload {res['payload']['desc']}, {how} "
+                 f"(server max_wait_ms 0)")
         L.append(f"  {'transport':<10}{'rt p50':>9}{'p90':>9}{'p99':>9}{'server':>9}{'ovh p50':>9}{'p90':>8}"
                  f"{'p99':>8}{'inproc':>9}{'rt-inp':>8}{'bare':>7}{'ours':>7}   floor p50 (transport.md)   "
-                 f"ovh <= floor+1 ms")
+                 f"ovh <= floor+1 ms   ovh <= 1 ms")
         for name, t in res["transports"].items():
             if "skipped" in t:
                 L.append(f"  {name:<10}skipped: {t['skipped']}")
@@ -811,7 +835,8 @@ def table(res: dict[str, Any]) -> str:
                      f"{fmt(t['inproc_act_ms']['p50']):>9}{fmt(t['overhead_vs_inproc_ms']):>8}"
                      f"{fmt(t['bare']['overhead_pct_ms']['p50'] if 'bare' in t else None):>7}"
                      f"{fmt(t.get('overhead_over_bare_ms')):>7}   "
-                     f"{fl['lo']:.2f}-{fl['hi']:.2f} ms{'':<15}{'yes' if t['within_1ms_of_floor'] else 'NO'}")
+                     f"{fl['lo']:.2f}-{fl['hi']:.2f} ms{'':<15}{'yes' if t['within_1ms_of_floor'] else 'NO':<20}"
+                     f"{'yes' if t['overhead_le_1ms'] else 'NO'}")
         L.append("  (ms; server = the reply's receipt-to-chunk time; ovh = round trip - server, per request; "
                  "rt-inp = rt p50 - inproc p50;")
         L.append("   bare = the same transport with a minimal server that spends the same compute per request "
@@ -1048,7 +1073,7 @@ def _main(a: argparse.Namespace) -> int:
                     "desc": f"{len(images)} x {size}x{size}x3 uint8"
                             f"{'' if state is None else f' + state({state.size})'} = "
                             f"{payload_bytes(images, state) / 1000:.1f} KB"},
-        "transports": {}, "parallel": {}, "notes": notes,
+        "transports": {}, "parallel": {}, "notes": notes, "baseline": a.baseline,
         "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY") or "unset (libgomp default: spin, then sleep)",
         "malloc_tuned": bool(malloc.get("applied")) or bool(os.environ.get("MALLOC_MMAP_THRESHOLD_")
                                                             and os.environ.get("MALLOC_TRIM_THRESHOLD_")),
@@ -1082,7 +1107,8 @@ def _main(a: argparse.Namespace) -> int:
                         continue
                     progress(f"transport {name}: {a.warmup} warm-up + {a.chunks} requests ...")
                     try:
-                        t = run_transport(name, h, eng1, cfg1, md, images, state, instruction, a.chunks, a.warmup)
+                        t = run_transport(name, h, eng1, cfg1, md, images, state, instruction, a.chunks, a.warmup,
+                                          a.baseline)
                     except Exception as e:
                         msg = f"{name}: client failed ({type(e).__name__}: {str(e).splitlines()[0][:300]})"
                         notes.append(msg)
@@ -1182,7 +1208,8 @@ def summary(res: dict[str, Any]) -> dict[str, Any]:
                        "server_total_p50_ms": t["server_total_ms"]["p50"], "inproc_act_p50_ms": t["inproc_act_ms"]["p50"],
                        "overhead_vs_inproc_ms": t["overhead_vs_inproc_ms"],
                        "floor_ms": [t["floor_ms"]["lo"], t["floor_ms"]["hi"]],
-                       "within_1ms_of_floor": t["within_1ms_of_floor"], "n": t["round_trip_ms"]["n"],
+                       "within_1ms_of_floor": t["within_1ms_of_floor"], "overhead_le_1ms": t["overhead_le_1ms"],
+                       "baseline": t["baseline"], "n": t["round_trip_ms"]["n"],
                        **({"bare_overhead_ms": t["bare"]["overhead_pct_ms"]["p50"],
                            "overhead_over_bare_ms": t["overhead_over_bare_ms"]} if "bare" in t else {})}
     par = dict(res["parallel"])

@@ -68,6 +68,7 @@ def test_tiny_in_process_grpc_and_one_session(latency, capsys, tmp_path):
     rt = g["round_trip_ms"]
     assert all(_positive(rt[k]) for k in ("p50", "p90", "p99"))
     assert math.isfinite(g["overhead_ms"]) and g["overhead_ms"] < rt["p50"]
+    assert g["baseline"] == "separate" and g["overhead_le_1ms"] == (g["overhead_ms"] <= 1.0)
     # The bare gRPC baseline ran with the same payload and compute: a positive overhead, and ours = ovh - bare.
     assert _positive(g["bare_overhead_ms"]) and g["bare_overhead_ms"] < rt["p50"]
     assert g["overhead_over_bare_ms"] == pytest.approx(g["overhead_ms"] - g["bare_overhead_ms"], abs=2e-3)
@@ -80,6 +81,15 @@ def test_tiny_in_process_grpc_and_one_session(latency, capsys, tmp_path):
     assert one["mean_batch_size"] == pytest.approx(1.0)
     assert plot.is_file() and plot.stat().st_size > 0
     assert "In process" in out and "grpc" in out  # the table came before the JSON line
+
+
+def test_interleaved_baseline(latency, capsys):
+    latency.main(["--preset", "tiny", "--device", "cpu", "--chunks", "3", "--warmup", "1", "--transports", "grpc",
+                  "--sessions", "none", "--no-bare", "--plot", "none", "--baseline", "interleaved"])
+    out = capsys.readouterr().out
+    g = _json_line(out)["transports"]["grpc"]
+    assert g["baseline"] == "interleaved" and _positive(g["inproc_act_p50_ms"])
+    assert "each request after an in-process engine.act" in out
 
 
 def test_json_only_prints_one_line(latency, capsys):
