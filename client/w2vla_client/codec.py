@@ -8,8 +8,8 @@
 
 Besides the transports, this is the only module that touches `*_pb2`. Decoding validates at the edge: a dtype
 outside the allow-list, a shape that does not match the byte count, or an oversized tensor raises
-`InvalidObservationError` naming the field, what was expected and what came. Arrays are decoded with
-`np.frombuffer` (no copy, read-only); callers copy when they keep them.
+`InvalidObservationError` naming the field, what was expected and what came. Arrays are decoded as
+views of the message's bytes (no copy, read-only; `writable=True` gives one copy); callers copy when they keep them.
 """
 
 from __future__ import annotations

@@ -160,8 +160,8 @@ class _ActStream:
     deadline; the stream is then `broken`, and the transport closes it (ending both threads) and opens a new one
     on the next act. The watchdog sleeps until the earliest deadline it may have to enforce (a step's, or
     `IDLE_WAKE_S` when none is in flight) and is woken early only when a step's deadline comes before that: with
-    the same timeout every step, about once per timeout. (It used to poll every 20 ms: 50 wake-ups a second, each
-    one taking the GIL from the control loop's process.)
+    the same timeout every step, about once per timeout. (It used to poll every 20 ms: 50 wake-ups a second in the
+    robot's process, and a hung step was cancelled up to 20 ms late.)
     """
 
     IDLE_WAKE_S = 10.0
