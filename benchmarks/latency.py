@@ -178,7 +178,8 @@ def build_parser() -> argparse.ArgumentParser:
                          "(default), or one before each request")
     ap.add_argument("--no-bare", action="store_true",
                     help="skip the bare-transport baselines (a minimal gRPC / websocket / Zenoh server that spends "
-                         "the same compute per request and replies 200 bytes: the transport's own overhead here)")
+                         "the same compute per request and replies 200 bytes: the transport's own overhead here; "
+                         "then the same with no compute, 'bare0')")
     ap.add_argument("--no-malloc-tuning", action="store_true",
                     help="keep glibc's malloc thresholds (default: raise them as w2vla-serve does, "
                          "w2vla_client.tuning; transport.md §1.3)")
@@ -822,7 +823,7 @@ def table(res: dict[str, Any]) -> str:
         L.append(f"Transports: 1 session back to back, payload {res['payload']['desc']}, {how} "
                  f"(server max_wait_ms 0)")
         L.append(f"  {'transport':<10}{'rt p50':>9}{'p90':>9}{'p99':>9}{'server':>9}{'ovh p50':>9}{'p90':>8}"
-                 f"{'p99':>8}{'inproc':>9}{'rt-inp':>8}{'bare':>7}{'ours':>7}   floor p50 (transport.md)   "
+                 f"{'p99':>8}{'inproc':>9}{'rt-inp':>8}{'bare':>7}{'ours':>7}{'bare0':>7}   floor p50 (transport.md)   "
                  f"ovh <= floor+1 ms   ovh <= 1 ms")
         for name, t in res["transports"].items():
             if "skipped" in t:
@@ -834,13 +835,15 @@ def table(res: dict[str, Any]) -> str:
                      f"{fmt(t['server_total_ms']['p50']):>9}{fmt(o['p50']):>9}{fmt(o['p90']):>8}{fmt(o['p99']):>8}"
                      f"{fmt(t['inproc_act_ms']['p50']):>9}{fmt(t['overhead_vs_inproc_ms']):>8}"
                      f"{fmt(t['bare']['overhead_pct_ms']['p50'] if 'bare' in t else None):>7}"
-                     f"{fmt(t.get('overhead_over_bare_ms')):>7}   "
+                     f"{fmt(t.get('overhead_over_bare_ms')):>7}"
+                     f"{fmt(t['bare_no_compute']['overhead_pct_ms']['p50'] if 'bare_no_compute' in t else None):>7}   "
                      f"{fl['lo']:.2f}-{fl['hi']:.2f} ms{'':<15}{'yes' if t['within_1ms_of_floor'] else 'NO':<20}"
                      f"{'yes' if t['overhead_le_1ms'] else 'NO'}")
         L.append("  (ms; server = the reply's receipt-to-chunk time; ovh = round trip - server, per request; "
                  "rt-inp = rt p50 - inproc p50;")
         L.append("   bare = the same transport with a minimal server that spends the same compute per request "
-                 "(no decode, no engine), ovh p50; ours = ovh - bare)")
+                 "(no decode, no engine), ovh p50; ours = ovh - bare;")
+        L.append("   bare0 = that bare transport with no compute between request and reply, back to back)")
     par = res["parallel"]
     if par.get("runs"):
         L.append("")
@@ -1120,6 +1123,10 @@ def _main(a: argparse.Namespace) -> int:
                             work_s = t["server_total_ms"]["p50"] / 1000.0
                             t["bare"] = run_bare(name, payload_bytes(images, state), work_s, a.chunks, a.warmup)
                             t["overhead_over_bare_ms"] = t["overhead_ms"] - t["bare"]["overhead_pct_ms"]["p50"]
+                            # The same bare transport with no compute between request and reply: what the
+                            # inference in between (cold caches, sleeping threads) adds to the transport alone.
+                            t["bare_no_compute"] = run_bare(name, payload_bytes(images, state), 0.0, a.chunks,
+                                                            a.warmup)
                         except Exception as e:  # noqa: BLE001 - a baseline must never cost the numbers
                             notes.append(f"{name}: bare baseline failed ({type(e).__name__}: {str(e)[:200]})")
                     res["transports"][name] = t
@@ -1211,7 +1218,9 @@ def summary(res: dict[str, Any]) -> dict[str, Any]:
                        "within_1ms_of_floor": t["within_1ms_of_floor"], "overhead_le_1ms": t["overhead_le_1ms"],
                        "baseline": t["baseline"], "n": t["round_trip_ms"]["n"],
                        **({"bare_overhead_ms": t["bare"]["overhead_pct_ms"]["p50"],
-                           "overhead_over_bare_ms": t["overhead_over_bare_ms"]} if "bare" in t else {})}
+                           "overhead_over_bare_ms": t["overhead_over_bare_ms"]} if "bare" in t else {}),
+                       **({"bare_no_compute_overhead_ms": t["bare_no_compute"]["overhead_pct_ms"]["p50"]}
+                          if "bare_no_compute" in t else {})}
     par = dict(res["parallel"])
     if par.get("runs"):
         par["runs"] = {k: (v if "skipped" in v else {

@@ -72,6 +72,8 @@ def test_tiny_in_process_grpc_and_one_session(latency, capsys, tmp_path):
     # The bare gRPC baseline ran with the same payload and compute: a positive overhead, and ours = ovh - bare.
     assert _positive(g["bare_overhead_ms"]) and g["bare_overhead_ms"] < rt["p50"]
     assert g["overhead_over_bare_ms"] == pytest.approx(g["overhead_ms"] - g["bare_overhead_ms"], abs=2e-3)
+    # ... and again with no compute in between (the transport alone, back to back).
+    assert _positive(g["bare_no_compute_overhead_ms"]) and g["bare_no_compute_overhead_ms"] < rt["p50"]
     assert d["malloc_tuned"] is True
     par = d["parallel"]
     assert par["transport"] == "grpc"
