@@ -1121,12 +1121,12 @@ def _main(a: argparse.Namespace) -> int:
                     if name in BARE_TRANSPORTS and not a.no_bare:
                         try:
                             work_s = t["server_total_ms"]["p50"] / 1000.0
-                            t["bare"] = run_bare(name, payload_bytes(images, state), work_s, a.chunks, a.warmup)
+                            nbytes = payload_bytes(images, state)
+                            t["bare"] = run_bare(name, nbytes, work_s, a.chunks, a.warmup)
                             t["overhead_over_bare_ms"] = t["overhead_ms"] - t["bare"]["overhead_pct_ms"]["p50"]
                             # The same bare transport with no compute between request and reply: what the
                             # inference in between (cold caches, sleeping threads) adds to the transport alone.
-                            t["bare_no_compute"] = run_bare(name, payload_bytes(images, state), 0.0, a.chunks,
-                                                            a.warmup)
+                            t["bare_no_compute"] = run_bare(name, nbytes, 0.0, a.chunks, a.warmup)
                         except Exception as e:  # noqa: BLE001 - a baseline must never cost the numbers
                             notes.append(f"{name}: bare baseline failed ({type(e).__name__}: {str(e)[:200]})")
                     res["transports"][name] = t
