@@ -5,8 +5,12 @@ memory, a querier that vanishes mid-request, concurrent sessions and draining.""
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -276,15 +280,12 @@ def test_a_service_never_stopped_does_not_keep_the_process_alive(tmp_path):
     """Python joins non-daemon threads before atexit handlers run: the service must start none (a test server that
     is stopped at exit hung the suite when a zenoh callback queryable, which runs callbacks on a non-daemon thread
     of zenoh's, replaced the FIFO channel for a while)."""
-    import subprocess
-    import sys
-
     script = tmp_path / "leak.py"
     script.write_text("from test_http_fake_engine import FakeEngine\n"
                       "from w2vla_server.zenoh_service import serve_zenoh\n"
                       "h = serve_zenoh(FakeEngine(), ['tcp/127.0.0.1:0'], 'leak/w2vla')\n"
                       "print('serving', flush=True)\n")
-    tests_dir = str(__import__("pathlib").Path(__file__).parent)
+    tests_dir = str(Path(__file__).parent)
     r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=60,
-                       env={**__import__("os").environ, "PYTHONPATH": tests_dir})
+                       env={**os.environ, "PYTHONPATH": tests_dir})
     assert r.returncode == 0 and "serving" in r.stdout, r.stderr[-2000:]
