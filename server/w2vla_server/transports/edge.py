@@ -18,7 +18,9 @@ import functools
 import hmac
 import ipaddress
 import logging
-from collections.abc import Iterable
+import threading
+import time
+from collections.abc import Callable, Iterable
 from typing import TYPE_CHECKING, TypeVar
 
 from google.protobuf import descriptor, descriptor_pb2, descriptor_pool, message_factory
@@ -83,6 +85,62 @@ def as_typed_error(
     return errors.InferenceError(
         f"internal server error (request {rid}); the traceback is in the server log", request_id=rid
     )
+
+
+class ClientErrorLog:
+    """One log line per client error, rate-limited: at most `burst` lines per `window_s` seconds per transport
+    (a token bucket); the lines it drops are counted and the next line it writes says how many. Client errors
+    are the sender's business (INFO, no traceback); our own faults are logged by `as_typed_error`, never
+    dropped. A flood of bad requests thus costs the log a few lines a second, not megabytes.
+
+        >>> errlog = ClientErrorLog(logging.getLogger("w2vla_server.grpc"), "gRPC")
+        >>> errlog.client_error("Act from %s -> %s: %s", "ipv4:10.0.0.5:4242", "INVALID_ARGUMENT", "state: ...")
+    """
+
+    def __init__(
+        self,
+        log: logging.Logger,
+        transport: str,
+        what: str = "client errors",
+        burst: int = 20,
+        window_s: float = 10.0,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.log, self.transport, self.what = log, transport, what
+        self.burst, self.rate = float(burst), float(burst) / float(window_s)
+        self._clock = clock
+        self._tokens, self._last = float(burst), clock()
+        self._lock = threading.Lock()
+        self.dropped = 0  # since the last line written
+        self.total_dropped = 0
+
+    def reset(self) -> None:
+        """A full budget again (tests start from one)."""
+        with self._lock:
+            self._tokens, self._last, self.dropped = self.burst, self._clock(), 0
+
+    def __call__(self, msg: str, *args: object, level: int = logging.INFO) -> bool:
+        return self.client_error(msg, *args, level=level)
+
+    def client_error(self, msg: str, *args: object, level: int = logging.INFO) -> bool:
+        """Log `msg % args` unless this transport's budget is spent; True if a line was written."""
+        with self._lock:
+            now = self._clock()
+            self._tokens = min(self.burst, self._tokens + (now - self._last) * self.rate)
+            self._last = now
+            if self._tokens < 1.0:
+                self.dropped += 1
+                self.total_dropped += 1
+                return False
+            self._tokens -= 1.0
+            dropped, self.dropped = self.dropped, 0
+        if not self.log.isEnabledFor(level):
+            return True
+        if dropped:
+            msg = f"{msg} (and %d more {self.transport} {self.what}, not logged)"
+            args = (*args, dropped)
+        self.log.log(level, msg, *args)
+        return True
 
 
 def error_dict(err: errors.W2VLAError) -> dict[str, str]:
@@ -222,6 +280,7 @@ def decode_observation(data: bytes, what: str = "message") -> Observation:
 
 __all__ = [
     "DEFAULT_MAX_MESSAGE_BYTES",
+    "ClientErrorLog",
     "as_typed_error",
     "check_token",
     "client_host",

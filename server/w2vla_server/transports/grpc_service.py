@@ -74,6 +74,7 @@ from w2vla_client.proto.w2vla.v1 import policy_pb2 as pb
 from w2vla_server.engine.api import EngineAPI
 from w2vla_server.transports.edge import (
     DEFAULT_MAX_MESSAGE_BYTES,
+    ClientErrorLog,
     as_typed_error,
     check_token,
     client_host,
@@ -83,6 +84,8 @@ from w2vla_server.transports.edge import (
 )
 
 log = logging.getLogger("w2vla_server.grpc")
+errlog = ClientErrorLog(log, "gRPC")  # client errors: one line each, rate-limited
+streamlog = ClientErrorLog(log, "gRPC", "stream openings and endings")  # so a stream flood is a few lines too
 
 SERVICE = "w2vla.v1.PolicyService"
 ERROR_KEY = "w2vla-error-bin"
@@ -154,7 +157,7 @@ class PolicyServicer:
         err = as_typed_error(exc, log, rid, context=f"gRPC {what}")
         if edge or not isinstance(exc, errors.W2VLAError):
             self._count(err)
-        log.debug("gRPC %s %s -> %s: %s", what, err.request_id, err.code, err)
+        errlog.client_error("gRPC %s from %s -> %s: %s", what, context.peer(), err.code, err)
         context.set_trailing_metadata(((ERROR_KEY, codec.encode_error(err).SerializeToString()),))
         context.abort(STATUS.get(err.code, grpc.StatusCode.INTERNAL), str(err))
 
@@ -241,7 +244,7 @@ class PolicyServicer:
 
     def Stream(self, request_iterator: Iterator[bytes], context: grpc.ServicerContext) -> Iterator[bytes]:
         peer = context.peer()
-        log.info("gRPC stream opened by %s", peer)
+        streamlog("gRPC stream opened by %s", peer)
         slot: list = [None]  # the request in flight, cancelled if the client goes away
 
         def on_end() -> None:
@@ -253,7 +256,7 @@ class PolicyServicer:
         try:
             yield from self._stream_replies(request_iterator, context, slot)
         finally:
-            log.info("gRPC stream from %s ended", peer)
+            streamlog("gRPC stream from %s ended", peer)
 
     def _stream_replies(
         self, request_iterator: Iterator[bytes], context: grpc.ServicerContext, slot: list
@@ -270,7 +273,7 @@ class PolicyServicer:
                 err = as_typed_error(e, log, rid, context="gRPC Stream")
                 if edge or not isinstance(e, errors.W2VLAError):
                     self._count(err)
-                log.debug("gRPC Stream %s -> %s: %s", err.request_id, err.code, err)
+                errlog.client_error("gRPC Stream from %s -> %s: %s", context.peer(), err.code, err)
                 resp = pb.StreamResponse(error=codec.encode_error(err))
             yield resp.SerializeToString()
 
@@ -634,7 +637,7 @@ class _Gate(grpc.ServerInterceptor):
         call.deadline = _NEVER
         t = self.limits.idle_timeout_s if call.stream else self.limits.message_timeout_s
         what = "next request message" if call.stream else "request message"
-        log.info("gRPC %s from %s: no %s within %.3g s; cancelled", call.method, call.peer, what, t)
+        errlog.client_error("gRPC %s from %s: no %s within %.3g s; cancelled", call.method, call.peer, what, t)
         call.context.cancel()
 
 

@@ -130,6 +130,7 @@ from w2vla_client.types import ActionChunk, Observation, RTCRequest
 from w2vla_server.engine.api import EngineAPI
 from w2vla_server.transports.edge import (
     DEFAULT_MAX_MESSAGE_BYTES,
+    ClientErrorLog,
     as_typed_error,
     check_token,
     client_host,
@@ -143,6 +144,7 @@ except ImportError as _e:  # pragma: no cover - depends on the install
     raise ImportError("the HTTP transport needs fastapi and uvicorn: pip install 'w2vla[http]'") from _e
 
 log = logging.getLogger("w2vla_server.http")
+errlog = ClientErrorLog(log, "HTTP")  # client errors: one line each, rate-limited
 
 # Whole request bodies above this get 413 (two 224x224 views are ~0.3 MB; JSON nested lists ~4x bigger).
 PROTO = "application/x-protobuf"
@@ -729,11 +731,9 @@ def build_app(
             headers["retry-after"] = "1"
         elif status in (408, 413):  # the rest of the body may still be coming: the connection is not reusable
             headers["connection"] = "close"
-        # one line, no traceback (as_typed_error logged ours with theirs)
-        if status >= 500:
-            log.warning("HTTP %s -> %d %s: %s", route, status, err.code, err)
-        else:
-            log.info("HTTP %s -> %d %s: %s", route, status, err.code, err)
+        # one line, no traceback (as_typed_error logged ours with theirs), rate-limited
+        level = logging.WARNING if status >= 500 else logging.INFO
+        errlog.client_error("HTTP %s -> %d %s: %s", route, status, err.code, err, level=level)
         if proto:
             return Response(codec.encode_error(err).SerializeToString(), status, headers, PROTO)
         return Response(json.dumps(error_dict(err)), status, headers, JSON_TYPE)
@@ -803,7 +803,7 @@ def build_app(
             )
             return error_response(err, proto, route, 408)
         except ClientDisconnect:
-            log.info("HTTP %s: client disconnected before sending the whole body", route)
+            errlog.client_error("HTTP %s: client disconnected before sending the whole body", route)
             replies[(route, "CLIENT_DISCONNECTED")] += 1
             return Response(status_code=499)
         except Exception as e:  # noqa: BLE001 - every failure becomes one typed error; tracebacks to the log
@@ -1423,7 +1423,7 @@ def _head_guard(base: type, timeout_s: float | None, max_bytes: int, replies: Co
         def _w2_refuse(self, status: int, reason: str, err: errors.W2VLAError) -> None:
             self._w2_disarm()
             err = as_typed_error(err, log)
-            log.info("HTTP connection %s -> %d %s: %s", self.client, status, err.code, err)
+            errlog.client_error("HTTP connection %s -> %d %s: %s", self.client, status, err.code, err)
             replies[("connection", err.code)] += 1
             _raw_error(self.transport, status, reason, err)
 

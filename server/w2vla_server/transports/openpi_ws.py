@@ -90,7 +90,14 @@ import numpy as np
 from w2vla_client import codec, errors
 from w2vla_client.types import Observation
 from w2vla_server.engine.api import EngineAPI
-from w2vla_server.transports.edge import DEFAULT_MAX_MESSAGE_BYTES, as_typed_error, check_token, client_host, error_dict
+from w2vla_server.transports.edge import (
+    DEFAULT_MAX_MESSAGE_BYTES,
+    ClientErrorLog,
+    as_typed_error,
+    check_token,
+    client_host,
+    error_dict,
+)
 
 try:
     import msgpack
@@ -101,6 +108,8 @@ except ImportError as _e:  # pragma: no cover - depends on the install
     raise ImportError("the openpi transport needs websockets: pip install 'w2vla[websockets]'") from _e
 
 log = logging.getLogger("w2vla_server.openpi")
+errlog = ClientErrorLog(log, "openpi")  # client errors: one line each, rate-limited
+connlog = ClientErrorLog(log, "openpi", "connection and episode events")  # so a connection flood is a few lines
 
 # Defaults of the websocket transports' limits (ServerConfig.ws_max_connections, ws_max_connections_per_client,
 # ws_idle_timeout_s).
@@ -539,7 +548,7 @@ def http_probe(engine: EngineAPI, token: str | None, handle: WsHandle, conn, req
         as_typed_error(e, log)
         r = conn.respond(http.HTTPStatus.UNAUTHORIZED, json.dumps(error_dict(e)) + "\n")
         r.headers["WWW-Authenticate"] = "Bearer"
-        log.info("%s: refused a connection from %s: %s", handle.name, conn.remote_address, e)
+        errlog.client_error("%s: refused a connection from %s: %s", handle.name, conn.remote_address, e)
         return r
     if path == "/metrics":
         return conn.respond(http.HTTPStatus.OK, engine.metrics_text())
@@ -565,7 +574,7 @@ def admit_connection(
     if err is None:
         return None
     engine.count_error(err.code)
-    log.info("%s: refused a connection from %s: %s", handle.name, conn.remote_address, err)
+    errlog.client_error("%s: refused a connection from %s: %s", handle.name, conn.remote_address, err)
     return reject(conn, as_typed_error(err, log))
 
 
@@ -635,7 +644,7 @@ async def close_idle(engine: EngineAPI, handle: WsHandle, conn, idle_timeout_s: 
     )
     as_typed_error(err, log)
     engine.count_error(err.code)
-    log.info("%s: %s idle for %g s: closing it", handle.name, conn.remote_address, idle_timeout_s)
+    connlog("%s: %s idle for %g s: closing it", handle.name, conn.remote_address, idle_timeout_s)
     await close_with_error(conn, err, CloseCode.POLICY_VIOLATION, f"idle for {idle_timeout_s:g} s (idle_timeout_s)")
 
 
@@ -809,13 +818,13 @@ def serve_openpi(
         prev_total_ms: float | None = None
         prompt: str | None = None  # the instruction of this episode's observations so far
         replied: float | None = None  # monotonic time of the previous reply (the pause rule's start)
-        log.info("openpi: %s connected, session %s", conn.remote_address, sid)
+        connlog("openpi: %s connected, session %s", conn.remote_address, sid)
 
         def new_episode(why: str) -> None:
             """Fresh history for the next observation; quick locked dict updates (no inference), so on the loop."""
             nonlocal step, prompt
             if step:
-                log.info("openpi: session %s: new episode after %d step(s) (%s)", sid, step, why)
+                connlog("openpi: session %s: new episode after %d step(s) (%s)", sid, step, why)
             try:
                 engine.reset_session(sid)
             except errors.SessionError:  # expired while the robot was away: the same id afresh
@@ -850,7 +859,7 @@ def serve_openpi(
                     if isinstance(d, Mapping) and CTRL_KEY in d:
                         kind = control_of(d)
                         extra = {k: repr(v)[:80] for k, v in d.items() if k != CTRL_KEY}
-                        log.info("openpi: session %s: %s %s", sid, kind, extra)
+                        connlog("openpi: session %s: %s %s", sid, kind, extra)
                         new_episode(kind)
                         await conn.send(pk.pack({"__ack__": kind, "session_id": sid}))
                         replied = time.monotonic()
@@ -879,12 +888,12 @@ def serve_openpi(
                     await conn.send(pk.pack(reply))
                     replied = time.monotonic()
                 except ConnectionClosed:
-                    log.info("openpi: session %s: client left before its reply", sid)
+                    connlog("openpi: session %s: client left before its reply", sid)
                     break
                 except Exception as e:  # noqa: BLE001 - every failure becomes one typed error (text + 1011)
                     err = mapper.annotate(as_typed_error(e, log, context=f"openpi infer (session {sid})"), origin)
                     err.session_id = err.session_id or sid
-                    log.info("openpi: session %s -> %s: %s", sid, err.code, err)
+                    errlog.client_error("openpi: session %s -> %s: %s", sid, err.code, err)
                     await close_with_error(conn, err)
                     break
                 finally:
@@ -894,7 +903,7 @@ def serve_openpi(
         finally:
             watch.stop()
             await close_session_quietly(engine, sid)
-            log.info("openpi: session %s closed", sid)
+            connlog("openpi: session %s closed", sid)
 
     handle.start(port, handler, process_request, max_message_bytes, process_response=drop_session_if_refused(engine))
     log.debug("openpi websocket listening on %s", handle.url)

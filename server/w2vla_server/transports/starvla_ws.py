@@ -65,7 +65,7 @@ import numpy as np
 from w2vla_client import errors
 from w2vla_client.types import Observation
 from w2vla_server.engine.api import EngineAPI
-from w2vla_server.transports.edge import as_typed_error, error_dict
+from w2vla_server.transports.edge import ClientErrorLog, as_typed_error, error_dict
 from w2vla_server.transports.openpi_ws import (
     DEFAULT_IDLE_TIMEOUT_S,
     DEFAULT_MAX_CONNECTIONS,
@@ -92,6 +92,8 @@ except ImportError as _e:  # pragma: no cover
     raise ImportError("the StarVLA transport needs websockets: pip install 'w2vla[websockets]'") from _e
 
 log = logging.getLogger("w2vla_server.starvla")
+errlog = ClientErrorLog(log, "StarVLA")  # client errors: one line each, rate-limited
+connlog = ClientErrorLog(log, "StarVLA", "connection events")  # so a connection flood is a few lines
 
 ACTIONS = ("normalized", "robot")
 # Keys of a request's payload (everything the official LIBERO W2 and RoboTwin clients send).
@@ -372,7 +374,7 @@ def serve_starvla(
         last_eval_step: list[int | None] = [None]
         owner = peer_of(conn)  # the key of this client's session quota
         watch = IdleWatch(engine, handle, conn, idle_s)
-        log.info("starvla: %s connected", conn.remote_address)
+        connlog("starvla: %s connected", conn.remote_address)
 
         def new_episode(r: _Robot) -> None:
             r.step = 0
@@ -479,7 +481,7 @@ def serve_starvla(
                 except Exception as e:  # noqa: BLE001 - not even a message: text frame + close 1011
                     handle.inflight -= 1
                     err = as_typed_error(e, log, context="starvla decode")
-                    log.info("starvla: %s -> %s: %s", conn.remote_address, err.code, err)
+                    errlog.client_error("starvla: %s -> %s: %s", conn.remote_address, err.code, err)
                     await close_with_error(conn, err)
                     break
                 req_id = msg.get("request_id", "default")
@@ -512,7 +514,7 @@ def serve_starvla(
                         }
                 except Exception as e:  # noqa: BLE001 - every failure becomes one typed error reply
                     err = as_typed_error(e, log, context="starvla infer")
-                    log.info("starvla: %s -> %s: %s", conn.remote_address, err.code, err)
+                    errlog.client_error("starvla: %s -> %s: %s", conn.remote_address, err.code, err)
                     reply = {
                         "status": "error",
                         "ok": False,
@@ -525,7 +527,7 @@ def serve_starvla(
                 try:
                     await conn.send(pk.pack(reply))
                 except ConnectionClosed:
-                    log.info("starvla: %s left before its reply", conn.remote_address)
+                    connlog("starvla: %s left before its reply", conn.remote_address)
                     break
                 watch.idle()
         finally:
@@ -533,7 +535,7 @@ def serve_starvla(
             sessions = [r.session_id for r in robots if r.session_id is not None]
             for sid in sessions:
                 await close_session_quietly(engine, sid)
-            log.info("starvla: %s closed (%d robots, %d sessions)", conn.remote_address, len(robots), len(sessions))
+            connlog("starvla: %s closed (%d robots, %d sessions)", conn.remote_address, len(robots), len(sessions))
 
     handle.start(port, handler, process_request, max_message_bytes)
     log.debug("StarVLA websocket listening on %s", handle.url)

@@ -59,6 +59,7 @@ from w2vla_client.proto.w2vla.v1 import policy_pb2 as pb
 from w2vla_server.engine.api import EngineAPI
 from w2vla_server.transports.edge import (
     DEFAULT_MAX_MESSAGE_BYTES,
+    ClientErrorLog,
     as_typed_error,
     check_token,
     decode_observation,
@@ -71,6 +72,7 @@ except ImportError as _e:  # pragma: no cover - depends on the install
     raise ImportError("the Zenoh transport needs eclipse-zenoh: pip install 'w2vla[zenoh]'") from _e
 
 log = logging.getLogger("w2vla_server.zenoh")
+errlog = ClientErrorLog(log, "Zenoh")  # client errors: one line each, rate-limited
 
 KEYS = ("act", "metadata", "sessions/create", "sessions/reset", "sessions/close", "health", "metrics")
 _PORT0 = re.compile(r"^(tcp|udp|tls|quic)/(.+):0$")
@@ -280,16 +282,16 @@ class ZenohHandle:
             with query:
                 query.reply(query.key_expr, payload, encoding=encoding)
         except Exception:  # the querier went away (timeout, closed session): nothing to answer
-            log.info("zenoh reply on %s not delivered (querier gone)", self.prefix, exc_info=True)
+            errlog.client_error("zenoh reply on %s not delivered (querier gone)", self.prefix)
 
     def _reply_err(self, query, err: errors.W2VLAError) -> None:
         self._count("errors")
-        log.info("zenoh %s -> %s: %s", query.key_expr, err.code, err)
+        errlog.client_error("zenoh %s -> %s: %s", query.key_expr, err.code, err)
         try:
             with query:
                 query.reply_err(codec.encode_error(err).SerializeToString(), encoding=_ERR_ENCODING)
         except Exception:
-            log.info("zenoh error reply not delivered (querier gone)", exc_info=True)
+            errlog.client_error("zenoh error reply on %s not delivered (querier gone)", self.prefix)
 
     # ------------------------------------------------------------------ lifecycle
     def stop(self, timeout_s: float = 5.0) -> None:
