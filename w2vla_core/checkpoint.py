@@ -46,8 +46,10 @@ def _skipped_prefixes(model) -> tuple[str, ...]:
 
 
 def _unique_state(model) -> tuple[dict[str, torch.Tensor], list[str]]:
-    """State dict without the skipped prefixes and with every shared storage stored once (tied lm_head)."""
+    """State dict without the skipped prefixes and with every shared storage stored once (tied lm_head); the VLM's
+    floating tensors in the dtype the config names (vlm.dtype)."""
     skip = _skipped_prefixes(model)
+    vlm_dtype = getattr(torch, model.cfg.vlm.dtype)
     seen: dict[tuple[int, int, tuple[int, ...]], str] = {}
     out: dict[str, torch.Tensor] = {}
     aliases: list[str] = []
@@ -59,6 +61,8 @@ def _unique_state(model) -> tuple[dict[str, torch.Tensor], list[str]]:
             aliases.append(name)
             continue
         seen[key] = name
+        if name.startswith("vlm.") and t.is_floating_point():
+            t = t.to(vlm_dtype)  # the trainer's float32 master weights are stored as the config's vlm.dtype
         out[name] = t.detach().contiguous()
     return out, aliases
 

@@ -53,7 +53,14 @@ from w2vla_core.train.sampler import ShardedBatchSampler
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["TrainConfig", "TrainResult", "build_model_config", "train"]
+__all__ = [
+    "TrainConfig",
+    "TrainResult",
+    "build_model_config",
+    "fp32_master_weights",
+    "resolve_mixed_precision",
+    "train",
+]
 
 LOSS_KEYS = ("act", "wrist", "cot", "total")
 STATE_DIR = "trainer_state"
@@ -118,7 +125,9 @@ class TrainConfig:
     cot_labels: str | None = None
     # "auto" (cuda when available), "cpu" or "cuda".
     device: str = "auto"
-    # "auto" (bf16 on a GPU that supports it, else no), "no", "bf16", "fp16".
+    # Autocast precision: "auto" (bf16 on a GPU that supports it, or wherever the model config stores the VLM in
+    # bfloat16; else no), "no", "bf16", "fp16". Trainable weights are always kept and updated in float32 (master
+    # weights); checkpoints store the VLM in the config's vlm.dtype.
     mixed_precision: str = "auto"
     # DDP find_unused_parameters: "auto" (on when a loss weight of 0 leaves parameters without gradient), "on", "off".
     ddp_find_unused: str = "auto"
@@ -312,6 +321,32 @@ def _split_episodes(tc: TrainConfig, reader: LeRobotReader) -> tuple[list[int], 
     return train_eps, val
 
 
+# ----------------------------------------------------------------------------------------------------- precision
+def resolve_mixed_precision(requested: str, cfg: W2VLAConfig, use_cuda: bool) -> str:
+    """The autocast precision of a run: ``requested`` unless "auto", which is bf16 on a GPU that supports it, or
+    wherever the model config stores the VLM in bfloat16 (its compute stays bf16, its weights are fp32 masters)."""
+    if requested != "auto":
+        return requested
+    if use_cuda and torch.cuda.is_bf16_supported():
+        return "bf16"
+    return "bf16" if cfg.vlm.dtype == "bfloat16" else "no"
+
+
+def fp32_master_weights(model: torch.nn.Module) -> int:
+    """Cast every trainable low-precision (bf16/fp16) parameter to float32 in place; returns how many elements.
+
+    AdamW on bf16 weights rounds most updates away (a bf16 weight near 0.02 moves in steps of 1.2e-4, an update at
+    lr 1e-5 is ~1e-5), so the trainer keeps float32 master weights, float32 optimizer state and applies every
+    update exactly; autocast gives the low-precision compute. Tied parameters are one object and cast once.
+    Frozen parameters (the V-JEPA encoder) keep their dtype."""
+    n = 0
+    for p in model.parameters():
+        if p.requires_grad and p.is_floating_point() and p.dtype in (torch.bfloat16, torch.float16):
+            p.data = p.data.float()
+            n += p.numel()
+    return n
+
+
 # ----------------------------------------------------------------------------------------------------- helpers
 def _mean_dict(rows: list[dict[str, float]]) -> dict[str, float | None]:
     if not rows:
@@ -398,13 +433,11 @@ def train(tc: TrainConfig) -> TrainResult:
     if tc.device == "cuda" and not torch.cuda.is_available():
         raise ValueError("train.device: 'cuda' requested but torch sees no CUDA device")
     use_cuda = tc.device == "cuda" or (tc.device == "auto" and torch.cuda.is_available())
-    mp = tc.mixed_precision
-    if mp == "auto":
-        mp = "bf16" if use_cuda and torch.cuda.is_bf16_supported() else "no"
 
     reader = LeRobotReader(tc.dataset)
     train_eps, val_eps = _split_episodes(tc, reader)
     cfg = build_model_config(tc, reader, has_cot=True)  # CoT presence is known once the dataset is open
+    mp = resolve_mixed_precision(tc.mixed_precision, cfg, use_cuda)
     dataset = W2VLADataset(
         tc.dataset,
         cfg,
@@ -440,6 +473,16 @@ def train(tc: TrainConfig) -> TrainResult:
     model = W2VLA(cfg)
     if tc.init_weights:
         init_weights(model, tc.init_weights)
+    upcast = fp32_master_weights(model)
+    if upcast:
+        logger.info(
+            "master weights: %d trainable parameter elements stored in %s are trained in float32 (autocast: %s); "
+            "checkpoints store them as %s",
+            upcast,
+            cfg.vlm.dtype,
+            mp,
+            cfg.vlm.dtype,
+        )
     model.to(accelerator.device)
     ocfg = tc.optim_config()
     if ocfg.warmup_steps >= tc.steps > 0:
