@@ -105,3 +105,18 @@ def test_sampler_shards_are_disjoint_and_resumable():
     assert next(iter(again)) == b.batch(2) and len(again) == 3
     assert ShardedBatchSampler(25, 4, seed=4).batch(0) != ShardedBatchSampler(25, 4, seed=3).batch(0)
     assert sorted(ShardedBatchSampler(5, 5, shuffle=True, seed=1).batch(1)) == list(range(5))  # epoch 2
+
+
+def test_default_schedule_ends_at_the_papers_floor(model):
+    """The paper's recipe (App. B.3): cosine to a minimum learning rate of 1e-6, in every group."""
+    from w2vla_core.train.trainer import TrainConfig
+
+    cfg = TrainConfig(steps=40, warmup_steps=4).optim_config()
+    assert cfg == OptimConfig(total_steps=40, warmup_steps=4)  # the trainer's defaults are the optimizer's
+    opt, sched = build_optimizer(model, cfg)
+    for _ in range(40):
+        opt.step()
+        sched.step()
+    last = _lrs(opt)
+    assert set(last) >= {"vlm", "predictor", "adapter", "action_head"}
+    assert all(v == pytest.approx(1e-6, rel=1e-9) for v in last.values()), last

@@ -1,5 +1,5 @@
-"""Mixed precision that learns: the VLM stored in bf16 trains through float32 master weights (bf16 autocast), and
-the checkpoints keep the dtype the model config names."""
+"""Mixed precision that learns: the VLM stored in bf16 trains through float32 master weights (bf16 autocast), the
+checkpoints keep the dtype the model config names, and the CoT loss is right in and out of autocast."""
 
 from __future__ import annotations
 
@@ -13,13 +13,15 @@ pytest.importorskip("accelerate")
 
 from safetensors import safe_open
 
+from w2vla_core.batch import random_batch
 from w2vla_core.checkpoint import init_weights, load_checkpoint
-from w2vla_core.config import get_config
+from w2vla_core.config import W2VLAConfig, get_config
 from w2vla_core.data.dataset import COT_PATH
 from w2vla_core.data.lerobot_writer import write_demo_dataset
 from w2vla_core.model import W2VLA
 from w2vla_core.train.cli import main
 from w2vla_core.train.trainer import fp32_master_weights, resolve_mixed_precision
+from w2vla_core.vlm.prompt import ROLE_COT
 
 CAMS = "main=observation.images.main,wrist=observation.images.wrist"
 TINY_CKPT = "w2vla_sim/assets/tiny"
@@ -94,3 +96,46 @@ def test_master_weights_and_precision_choice():
     assert resolve_mixed_precision("auto", bf16, use_cuda=False) == "bf16"  # the VLM computes in bf16 on CPU too
     assert resolve_mixed_precision("auto", cfg, use_cuda=False) == "no"
     assert resolve_mixed_precision("no", bf16, use_cuda=False) == "no"
+
+
+def _bf16_tiny() -> W2VLA:
+    d = get_config("tiny").to_dict()
+    d["vlm"]["dtype"] = "bfloat16"
+    d["loss"]["lambda_cot"] = 0.1
+    return W2VLA(W2VLAConfig.from_dict(d))
+
+
+def _reference_cot(model: W2VLA, hidden: torch.Tensor, prompt) -> float:
+    """Float64 CE over the CoT target positions, from the same states and the LM head's weights."""
+    keep = prompt.roles[:, 1:] == ROLE_COT
+    w = model.vlm.qwen.lm_head.weight.detach().double()
+    logits = hidden[:, :-1][keep].double() @ w.T
+    return float(torch.nn.functional.cross_entropy(logits, prompt.input_ids[:, 1:][keep]))
+
+
+@pytest.mark.parametrize("masters", [False, True], ids=["bf16-weights", "fp32-masters"])
+def test_cot_loss_in_and_out_of_autocast(masters):
+    """The CoT loss on fp32 hidden states with a bf16 (or fp32 master) LM head, with and without bf16 autocast."""
+    torch.manual_seed(0)
+    model = _bf16_tiny()
+    if masters:
+        fp32_master_weights(model)
+    batch = random_batch(model.cfg, 2)
+    with torch.no_grad():
+        enc = model.encode(batch, with_cot=True)
+    assert enc.hidden.dtype == torch.float32 and bool((enc.prompt.roles == ROLE_COT).any())
+    ref = _reference_cot(model, enc.hidden, enc.prompt)
+    plain = model.vlm.cot_loss(enc.hidden, enc.prompt)  # outside autocast
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        auto = model.vlm.cot_loss(enc.hidden, enc.prompt)
+    assert plain.dtype == auto.dtype == torch.float32
+    tol = 0.05 if not masters else 1e-4  # bf16 logits (stored bf16 head) vs float64
+    assert float(plain) == pytest.approx(ref, rel=tol)
+    assert float(auto) == pytest.approx(ref, rel=0.05)  # autocast: bf16 matmul
+    # The whole training forward, both ways, and its gradient reaches the LM head.
+    out = model(batch, generator=torch.Generator().manual_seed(0))
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out_auto = model(batch, generator=torch.Generator().manual_seed(0))
+    assert torch.isfinite(out["cot"]) and torch.isfinite(out_auto["cot"]) and float(out["cot"]) > 0
+    out_auto["total"].backward()
+    assert model.vlm.qwen.lm_head.weight.grad is not None

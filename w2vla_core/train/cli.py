@@ -169,7 +169,8 @@ def build_parser() -> argparse.ArgumentParser:
     a(
         "--min-lr-mode",
         choices=("ratio", "absolute"),
-        help="ratio: floor = peak * min_lr / 2.5e-5 per group (starVLA, default); absolute: every group ends at min_lr",
+        help="absolute: every group ends at min_lr (the paper, default); ratio: floor = peak * min_lr / 2.5e-5 per "
+        "group (starVLA's trainer: the VLM ends at 4e-7)",
     )
     a("--grad-clip", type=float, metavar="C", help=f"max gradient norm, 0 = off (default {_D.grad_clip})")
     g = p.add_argument_group("hardware")

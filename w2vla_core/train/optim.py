@@ -23,15 +23,14 @@ Schedule, per group with peak ``lr_g`` (``step`` = optimizer steps taken so far)
     step < W:   lr_g * step / W                                           (linear from 0, as transformers)
     step >= W:  lr_g * (r_g + (1 - r_g) * 0.5 * (1 + cos(pi * p)))      p = (step - W) / (T - W), clamped to 1
 
-The floor ratio ``r_g`` has two modes (starVLA ``starVLA/training/trainer_utils/trainer_tools.py`` uses transformers'
-``get_scheduler("cosine_with_min_lr")``, which turns ``min_lr`` into ``min_lr / optimizer.defaults["lr"]``):
+The floor ratio ``r_g`` has two modes:
 
-* ``"ratio"`` (default, starVLA / transformers ``cosine_with_min_lr`` semantics): r_g = min_lr / base_lr for every
-  group, base_lr = 2.5e-5 (starVLA's `base`), so the VLM ends at 4e-7 and the action head at 4e-6;
-* ``"absolute"``: r_g = min(1, min_lr / lr_g), every group ends at exactly min_lr (1e-6).
-
-The default follows the code the paper's numbers come from (starVLA's trainer), not the literal reading of
-"floor 1e-6"; ``--min-lr-mode absolute`` gives the literal one.
+* ``"absolute"`` (default, the paper's recipe, App. B.3: "a cosine learning-rate schedule with a minimum learning
+  rate 1e-6"): r_g = min(1, min_lr / lr_g), so every group ends at exactly min_lr (1e-6);
+* ``"ratio"`` (transformers ``cosine_with_min_lr`` semantics, which starVLA's trainer
+  ``starVLA/training/trainer_utils/trainer_tools.py`` uses: ``min_lr`` becomes ``min_lr / optimizer.defaults["lr"]``):
+  r_g = min_lr / base_lr for every group, base_lr = 2.5e-5 (starVLA's `base`), so the VLM ends at 4e-7 and the
+  action head at 4e-6.
 """
 
 from __future__ import annotations
@@ -87,8 +86,8 @@ class OptimConfig:
     total_steps: int = 100_000
     # LR floor at the end of the cosine.
     min_lr: float = 1e-6
-    # "ratio": floor = peak * min_lr / base_lr in every group (starVLA); "absolute": floor = min_lr per group.
-    min_lr_mode: str = "ratio"
+    # "absolute": every group ends at min_lr (the paper, B.3); "ratio": floor = peak * min_lr / base_lr (starVLA).
+    min_lr_mode: str = "absolute"
     # Base LR the "ratio" mode divides by (starVLA's learning_rate.base).
     base_lr: float = 2.5e-5
 

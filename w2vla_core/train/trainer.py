@@ -143,8 +143,8 @@ class TrainConfig:
     schedule_steps: int | None = None
     # LR floor.
     min_lr: float = 1e-6
-    # "ratio" (starVLA: floor = peak * min_lr / 2.5e-5) or "absolute" (every group ends at min_lr).
-    min_lr_mode: str = "ratio"
+    # "absolute" (every group ends at min_lr, the paper's B.3) or "ratio" (starVLA: floor = peak * min_lr / 2.5e-5).
+    min_lr_mode: str = "absolute"
     # Max gradient norm (0 = no clipping).
     grad_clip: float = 1.0
     # Other optimizer fields (w2vla_core.train.optim.OptimConfig), e.g. {"lr_vlm": 2e-5}.
