@@ -106,18 +106,12 @@ import io
 import json
 import logging
 import math
-import os
-import pickle
-import queue
 import re
 import socket
-import subprocess
-import sys
 import threading
 import time
 from collections import Counter
 from collections.abc import Mapping
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -137,6 +131,7 @@ from w2vla_server.transports.edge import (
     error_dict,
     parse_proto,
 )
+from w2vla_server.transports.offload import ParseWorkers
 
 try:
     from fastapi import Request  # module level: FastAPI resolves the endpoints' annotations from here
@@ -152,6 +147,7 @@ JSON_TYPE = "application/json"
 PROTO_TYPES = frozenset({PROTO, "application/protobuf", "application/vnd.google.protobuf", "application/octet-stream"})
 # JSON act bodies above this are parsed in a worker process (json_workers), so nested lists never stall the loop.
 JSON_OFFLOAD_BYTES = 64 * 1024
+PARSE_TARGET = "w2vla_server.transports.http_app:observation_from_body"  # what those processes run
 # The bodies of routes that take a small message (CreateSessionRequest) are refused with 413 above this.
 SMALL_BODY_BYTES = 64 * 1024
 TIMEOUT_HEADER = "x-w2vla-timeout-s"
@@ -577,117 +573,6 @@ def _proto_body(headers: Mapping[str, str]) -> bool:
     return headers.get("content-type", "").split(";")[0].strip().lower() in PROTO_TYPES
 
 
-class ParseWorkers:
-    """`n` processes that run `observation_from_body` on JSON act bodies, each started on first need: `python -c`
-    children importing this module, fed length-prefixed pickles on stdin, answering on stdout. Not
-    `multiprocessing`: its spawn start re-imports the parent's `__main__` script in the child, which re-runs a
-    script that starts a server without an `if __name__ == "__main__":` guard. A child that dies is replaced on
-    the next call (the call it was serving fails with a 500: our fault, or the machine's)."""
-
-    def __init__(self, n: int) -> None:
-        self.n = n
-        self._slots: queue.Queue = queue.Queue()  # an idle child, or None: a free slot to start one in
-        for _ in range(n):
-            self._slots.put(None)
-        self._threads = ThreadPoolExecutor(n, thread_name_prefix="w2vla-json")  # one per child: none waits long
-        self._children: set[subprocess.Popen] = set()
-        self._lock = threading.Lock()
-        self.closed = False
-
-    def _start(self) -> subprocess.Popen:
-        code = (
-            f"import sys; sys.path[:0] = {sys.path!r}; "
-            "from w2vla_server.transports.http_app import _parse_worker_main; _parse_worker_main()"
-        )
-        child = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE, stdout=subprocess.PIPE)
-        with self._lock:
-            self._children.add(child)
-        return child
-
-    def _call(self, args: tuple) -> Observation:
-        child = self._slots.get()
-        ok = False
-        try:
-            if child is None:
-                child = self._start()
-            _send_frame(child.stdin, pickle.dumps(args, protocol=5))
-            status, value = pickle.loads(_recv_frame(child.stdout))
-            ok = True
-        finally:
-            if not ok and child is not None:
-                self._discard(child)
-            self._slots.put(child if ok else None)
-        if status == "ok":
-            return value
-        if status == "error":  # a typed client error, raised in the child
-            raise value
-        raise RuntimeError(f"the JSON parsing process failed: {value}")
-
-    def _discard(self, child: subprocess.Popen) -> None:
-        with self._lock:
-            self._children.discard(child)
-        with contextlib.suppress(OSError):
-            child.kill()
-            child.wait(1.0)
-
-    async def parse(self, raw: bytes, session_id: str, limits: JsonLimits) -> Observation:
-        if self.closed:
-            raise RuntimeError("the JSON parsing processes are stopped")
-        loop = asyncio.get_running_loop()
-        return await loop.run_in_executor(self._threads, self._call, (raw, session_id, limits))
-
-    def close(self) -> None:
-        self.closed = True
-        with self._lock:
-            children, self._children = list(self._children), set()
-        for child in children:
-            with contextlib.suppress(OSError):
-                child.stdin.close()  # EOF: the child exits
-            try:
-                child.wait(1.0)
-            except subprocess.TimeoutExpired:
-                child.kill()
-        self._threads.shutdown(wait=False)
-
-
-def _send_frame(f, payload: bytes) -> None:
-    f.write(len(payload).to_bytes(8, "little") + payload)
-    f.flush()
-
-
-def _recv_frame(f) -> bytes:
-    head = f.read(8)
-    if len(head) < 8:
-        raise EOFError("the JSON parsing process exited")
-    n = int.from_bytes(head, "little")
-    payload = f.read(n)
-    if len(payload) < n:
-        raise EOFError("the JSON parsing process exited mid-reply")
-    return payload
-
-
-def _parse_worker_main() -> None:
-    """A ParseWorkers child: (body, session id, limits) in, ("ok", Observation) / ("error", typed error) /
-    ("bug", traceback text) out, until stdin closes. Its stdout is the channel, so fd 1 is pointed at stderr."""
-    import traceback
-
-    inp = os.fdopen(os.dup(0), "rb")
-    out = os.fdopen(os.dup(1), "wb")
-    os.dup2(2, 1)
-    while True:
-        try:
-            args = pickle.loads(_recv_frame(inp))
-        except EOFError:
-            return
-        try:
-            answer: tuple = ("ok", observation_from_body(*args))
-        except errors.W2VLAError as e:
-            answer = ("error", e)
-        except Exception:  # noqa: BLE001 - our bug: its traceback goes to the parent's log
-            answer = ("bug", traceback.format_exc())
-        _send_frame(out, pickle.dumps(answer, protocol=5))
-
-
 def build_app(
     engine: EngineAPI,
     token: str | None = None,
@@ -829,7 +714,7 @@ def build_app(
             side, why = int(size * image_scale), f" ({image_scale:g} x the model's {size} px input)"
         return JsonLimits(max_json_depth, max_json_items, side, max_image_pixels, max_message_bytes, why)
 
-    workers = ParseWorkers(json_workers) if json_workers > 0 else None
+    workers = ParseWorkers(json_workers, PARSE_TARGET) if json_workers > 0 else None
 
     def close() -> None:
         if workers is not None:

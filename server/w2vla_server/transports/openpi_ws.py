@@ -59,7 +59,10 @@ connections (default 128) and `max_connections_per_client` per peer address (def
 HTTP 429 with the typed RESOURCE_EXHAUSTED error naming the limit (`connections` / `connections_per_client`,
 expected, got). A connection that sends no message for `idle_timeout_s` (default 60 s; 0 = never) gets the typed
 error (field `idle_timeout_s`) as a text frame and close 1008, which frees its session and its slot; the time a
-request spends in inference does not count. /healthz, /readyz and /metrics are not counted.
+request spends in inference does not count. /healthz, /readyz and /metrics are not counted. A frame larger than
+`WsHandle.offload_bytes` (default 512 KiB) is decoded in a worker process (`offload.ParseWorkers`), so a large
+nested-list frame does not stall the loop; a frame may carry at most MAX_LIST_ITEMS (2^23) numbers as nested
+lists (binary msgpack-numpy arrays are not counted).
 
 Observation keys: nested dicts are flattened with "/" (`{"images": {"cam_high": x}}` -> `images/cam_high`) and
 each flat key is looked up in `key_map` (DEFAULT_KEY_MAP below: LIBERO, ALOHA, DROID); a target is a view name of
@@ -98,6 +101,7 @@ from w2vla_server.transports.edge import (
     client_host,
     error_dict,
 )
+from w2vla_server.transports.offload import ParseWorkers
 
 try:
     import msgpack
@@ -116,6 +120,14 @@ connlog = ClientErrorLog(log, "openpi", "connection and episode events")  # so a
 DEFAULT_MAX_CONNECTIONS = 128
 DEFAULT_MAX_CONNECTIONS_PER_CLIENT = 32
 DEFAULT_IDLE_TIMEOUT_S = 60.0
+# Frames above this are decoded in a worker process (`unpack_frame` there), so a nested-list frame cannot stall the
+# loop: decoding costs up to ~0.2 us per byte (json-like nested lists), 0.1 s at 512 KiB; a frame of two 256 x 256
+# images as openpi's binary arrays is 0.4 MB and decodes in microseconds here.
+DEFAULT_OFFLOAD_BYTES = 512 * 1024
+UNPACK_TARGET = "w2vla_server.transports.openpi_ws:unpack_frame"
+# Most numbers a frame may carry as nested lists (as the HTTP transport's JSON item cap); binary arrays are not
+# counted. A frame of two 224 x 224 images as nested lists is 0.3 M.
+MAX_LIST_ITEMS = 1 << 23
 
 
 # openpi observation key (flattened with "/") -> our target: a view name, "state", "instruction", or None (drop).
@@ -222,6 +234,55 @@ def unpackb(data: bytes) -> Any:
             expected="msgpack-numpy map",
             got=f"{len(data)} undecodable bytes",
         ) from None
+
+
+def _numeric_leaf(v: list | tuple) -> bool:
+    """Whether the first leaf of nested lists `v` is a number (a cheap test before `np.asarray` tries them all)."""
+    while isinstance(v, (list, tuple)):
+        if not v:
+            return False
+        v = v[0]
+    return isinstance(v, (int, float, np.number, np.bool_))
+
+
+def arrays_from_lists(obj: Any, max_items: int = MAX_LIST_ITEMS) -> Any:
+    """Nested lists of numbers anywhere in a decoded frame -> numpy arrays (what the key mappers would make of
+    them anyway); ragged or mixed lists, strings and arrays are left as they are. Done for every frame, whether
+    decoded here or in a worker (so both give the same result); it is also what lets a worker hand back a large
+    nested-list frame as arrays instead of millions of pickled ints. More than `max_items` numbers in such lists
+    is refused (field `message`)."""
+    count = [0]
+
+    def walk(o: Any, depth: int) -> Any:
+        if depth > 8:
+            return o
+        if isinstance(o, dict):
+            return {k: walk(v, depth + 1) for k, v in o.items()}
+        if isinstance(o, (list, tuple)):
+            if not _numeric_leaf(o):
+                return [walk(v, depth + 1) for v in o]
+            try:
+                a = np.asarray(o)
+            except (ValueError, OverflowError):  # ragged, or an int beyond int64
+                return o
+            if a.dtype.kind not in _NUMERIC_KINDS:
+                return o
+            count[0] += a.size
+            if count[0] > max_items:
+                raise errors.invalid(
+                    "message",
+                    f"at most {max_items} numbers as nested lists (send arrays as msgpack-numpy binary)",
+                    f"more than {max_items}",
+                )
+            return a
+        return o
+
+    return walk(obj, 0)
+
+
+def unpack_frame(data: bytes) -> Any:
+    """A whole frame: `unpackb`, then `arrays_from_lists` (what a `ParseWorkers` child runs for large frames)."""
+    return arrays_from_lists(unpackb(data))
 
 
 # ----------------------------------------------------------------------------------------------- conversions
@@ -385,8 +446,10 @@ class WsHandle:
     in-flight requests, then closes every connection with 1001). Built first, then `start(...)`ed, so the
     connection handlers can hold it (`inflight`, `draining`) before the first client arrives."""
 
-    def __init__(self, name: str, host: str) -> None:
+    def __init__(self, name: str, host: str, offload_bytes: int | None = DEFAULT_OFFLOAD_BYTES) -> None:
         self.name, self.host = name, host
+        self.offload_bytes = offload_bytes  # frames above are decoded by a worker process (None: never)
+        self._workers: ParseWorkers | None = None
         self.port = 0
         self.inflight = 0
         self.draining = False
@@ -418,6 +481,20 @@ class WsHandle:
         if not self._started.wait(start_timeout_s) or self._error is not None:
             raise RuntimeError(f"the {self.name} websocket server on {self.host}:{port} did not start: {self._error}")
         return self
+
+    async def unpack(self, data: bytes) -> Any:
+        """One binary frame -> Python (`unpack_frame`): here when small, in a worker process when larger than
+        `offload_bytes`, so the loop keeps serving every other connection (and /healthz) meanwhile."""
+        if self.offload_bytes is None or len(data) <= self.offload_bytes:
+            return unpack_frame(data)
+        if self._workers is None:
+            self._workers = ParseWorkers(1, UNPACK_TARGET)
+        try:
+            return await self._workers.parse(data)
+        except errors.W2VLAError:
+            raise
+        except Exception as e:  # the worker died or failed: our fault, typed by the caller
+            raise RuntimeError(f"decoding a {len(data)}-byte frame in the worker process failed: {e}") from e
 
     def room(self, peer: str, max_connections: int | None, max_per_client: int | None) -> errors.W2VLAError | None:
         """The typed error refusing one more connection from `peer`, or None when it fits both caps."""
@@ -521,6 +598,8 @@ class WsHandle:
             log.warning("%s: shutdown did not finish cleanly", self.name, exc_info=True)
         self._loop.call_soon_threadsafe(self._loop.stop)
         self._thread.join(timeout_s)
+        if self._workers is not None:
+            self._workers.close()
 
     def __enter__(self):  # -> WsHandle
         return self
@@ -855,7 +934,7 @@ def serve_openpi(
                         )
                     if isinstance(msg, str):
                         raise errors.invalid("message", "a binary msgpack-numpy frame", "a text frame")
-                    d = unpackb(msg)
+                    d = await handle.unpack(msg)
                     if isinstance(d, Mapping) and CTRL_KEY in d:
                         kind = control_of(d)
                         extra = {k: repr(v)[:80] for k, v in d.items() if k != CTRL_KEY}

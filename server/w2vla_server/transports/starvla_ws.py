@@ -83,7 +83,6 @@ from w2vla_server.transports.openpi_ws import (
     peer_of,
     state_of,
     text_of,
-    unpackb,
 )
 
 try:
@@ -475,7 +474,7 @@ def serve_starvla(
                 try:
                     if isinstance(raw, str):
                         raise errors.invalid("message", "a binary msgpack frame", "a text frame")
-                    msg = unpackb(raw)
+                    msg = await handle.unpack(raw)
                     if not isinstance(msg, Mapping):
                         raise errors.invalid("message", "a msgpack map", type(msg).__name__)
                 except Exception as e:  # noqa: BLE001 - not even a message: text frame + close 1011
