@@ -271,6 +271,60 @@ def test_idle_and_trickling_connections_are_closed(strict):
     assert dt is not None and dt < HEADER_TIMEOUT_S + 2 and got.startswith(b"HTTP/1.1 200"), (dt, got[:80])
 
 
+def _open_from(port: int, source: str) -> socket.socket:
+    """A TCP connection to the server from the loopback address `source` (Linux routes all of 127/8 to lo)."""
+    return socket.create_connection(("127.0.0.1", port), timeout=5, source_address=(source, 0))
+
+
+def _refusal(s: socket.socket) -> bytes:
+    s.settimeout(5)
+    got = b""
+    with contextlib.suppress(OSError):
+        while chunk := s.recv(65536):
+            got += chunk
+    return got
+
+
+def test_connection_caps_per_client_and_in_all_leave_room_for_others():
+    """Before, any number of idle connections stayed open until the head timeout: 500 of them took every
+    connection the process could serve. Now one client host has a quota and the server a total."""
+    handle = serve_http(FakeEngine(image_size=SIZE), "127.0.0.1", 0, max_connections=5, max_connections_per_client=3)
+    held: list[socket.socket] = []
+    try:
+        held += [_open_from(handle.port, "127.0.0.1") for _ in range(3)]  # the abuser's full quota, idle
+        time.sleep(0.2)
+        extra = _open_from(handle.port, "127.0.0.1")
+        got = _refusal(extra)
+        extra.close()
+        assert got.startswith(b"HTTP/1.1 429"), got[:100]
+        d = json.loads(got.split(b"\r\n\r\n", 1)[1])
+        assert d["code"] == "RESOURCE_EXHAUSTED" and d["field"] == "connections_per_client", d
+        assert d["expected"] == "<= 3 open connections per client", d
+        # a fresh, well-behaved client on another host still gets a session
+        with httpx.Client(
+            base_url=handle.url, trust_env=False, timeout=10, transport=httpx.HTTPTransport(local_address="127.0.0.2")
+        ) as c:
+            r = c.post("/v1/sessions")
+            assert r.status_code == 200 and r.json()["session_id"], r.text
+        held.append(_open_from(handle.port, "127.0.0.3"))
+        held.append(_open_from(handle.port, "127.0.0.4"))
+        time.sleep(0.2)
+        sixth = _open_from(handle.port, "127.0.0.5")
+        got = _refusal(sixth)
+        sixth.close()
+        assert got.startswith(b"HTTP/1.1 429") and b'"field": "connections"' in got, got[:300]
+        for s in held[:3]:  # the abuser leaves: its slots are free again
+            s.close()
+        held = held[3:]
+        time.sleep(0.3)
+        with httpx.Client(base_url=handle.url, trust_env=False, timeout=10) as c:
+            assert c.get("/healthz").status_code == 200
+    finally:
+        for s in held:
+            s.close()
+        handle.stop(5)
+
+
 def test_oversized_headers_get_431(strict):
     head = b"GET /healthz HTTP/1.1\r\nhost: x\r\n" + b"".join(b"x-pad-%d: %s\r\n" % (i, b"a" * 1000) for i in range(70))
     dt, got = _talk(strict.port, head)

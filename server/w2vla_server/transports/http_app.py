@@ -68,6 +68,10 @@ table). Every refusal is a typed 4xx naming the field, what was expected and wha
   A small subclass of uvicorn's protocol class does this (`_head_guard`): uvicorn 0.58 bounds neither for httptools
   (h11 has `h11_max_incomplete_event_size`, no deadline), and its keep-alive timer runs only between requests and
   stops at the first byte.
+- Connections: at most `max_connections` (256) open in all and `max_connections_per_client` (64) per client host;
+  one more gets 429 with the typed RESOURCE_EXHAUSTED error (field `connections` / `connections_per_client`) and
+  is closed. An idle keep-alive connection is closed after 30 s (uvicorn's keep-alive), a silent new one after
+  `header_timeout_s`.
 - Body: all of it within `body_timeout_s` (30 s) of the app starting to read it, else 408 + close (the slow-upload
   "slowloris"); at most `max_message_bytes` (413). Bytes a client keeps sending after its reply (a body the route
   did not read) get `header_timeout_s` too.
@@ -156,6 +160,8 @@ TIMEOUT_HEADER = "x-w2vla-timeout-s"
 HEADER_TIMEOUT_S = 10.0  # the request line and headers, from their first byte (or the connect)
 BODY_TIMEOUT_S = 30.0  # the whole body, from when the app starts reading it
 MAX_HEADER_BYTES = 64 * 1024  # the request line and headers together
+MAX_CONNECTIONS = 256  # open TCP connections in all; one more is answered 429 and closed
+MAX_CONNECTIONS_PER_CLIENT = 64  # open connections of one client host (keep-alive pools count each connection)
 MAX_JSON_DEPTH = 64  # arrays and objects inside each other
 MAX_JSON_ITEMS = 1 << 23  # array elements and object members in one body (8,388,608)
 IMAGE_SCALE = 4.0  # an encoded or nested-list image's side, as a multiple of the model's input size
@@ -1234,7 +1240,54 @@ def _raw_error(transport, status: int, reason: str, err: errors.W2VLAError) -> N
     transport.close()
 
 
-def _head_guard(base: type, timeout_s: float | None, max_bytes: int, replies: Counter) -> type:
+class ConnectionCaps:
+    """Open connections in all and per client host, with the caps they are held to (None: no cap). Touched only
+    on the server's event loop thread."""
+
+    def __init__(self, max_connections: int | None, max_per_client: int | None) -> None:
+        self.max_connections, self.max_per_client = max_connections, max_per_client
+        self.open = 0
+        self.per_client: Counter[str] = Counter()
+
+    def refuse(self, host: str) -> errors.W2VLAError | None:
+        """The typed error refusing one more connection from `host`, or None (then call `admit`)."""
+        if self.max_per_client is not None and host and self.per_client[host] >= self.max_per_client:
+            n = self.max_per_client
+            return errors.ResourceExhaustedError(
+                f"connections_per_client: this client already has {self.per_client[host]} open HTTP connections, "
+                f"at most {n}; reuse one (keep-alive) or close one first",
+                field="connections_per_client",
+                expected=f"<= {n} open connections per client",
+                got=f"{self.per_client[host] + 1}",
+            )
+        if self.max_connections is not None and self.open >= self.max_connections:
+            return errors.ResourceExhaustedError(
+                f"connections: all {self.max_connections} HTTP connections are open; retry later",
+                field="connections",
+                expected=f"<= {self.max_connections} open connections",
+                got=f"{self.open + 1}",
+            )
+        return None
+
+    def admit(self, host: str) -> None:
+        self.open += 1
+        self.per_client[host] += 1
+
+    def release(self, host: str) -> None:
+        self.open -= 1
+        self.per_client[host] -= 1
+        if self.per_client[host] <= 0:
+            del self.per_client[host]
+
+
+def _peer_host(transport) -> str:
+    peer = transport.get_extra_info("peername")
+    return client_host(peer[0]) if isinstance(peer, (tuple, list)) and peer and isinstance(peer[0], str) else ""
+
+
+def _head_guard(
+    base: type, timeout_s: float | None, max_bytes: int, replies: Counter, caps: ConnectionCaps | None = None
+) -> type:
     """`base` (uvicorn's H11Protocol or HttpToolsProtocol) with two bounds on each request head, which uvicorn
     lacks: it must arrive within `timeout_s` (else 408) and in at most `max_bytes` (else 431); both close the
     connection. The clock starts at the connect, then at the first byte after each request: uvicorn's keep-alive
@@ -1248,13 +1301,25 @@ def _head_guard(base: type, timeout_s: float | None, max_bytes: int, replies: Co
     class HeadGuard(base):  # type: ignore[misc, valid-type]
         _w2_timer: asyncio.TimerHandle | None = None
         _w2_bytes = 0
+        _w2_host: str | None = None  # set while this connection is counted in `caps`
 
         def connection_made(self, transport) -> None:
             super().connection_made(transport)
+            if caps is not None:
+                host = _peer_host(transport)
+                err = caps.refuse(host)
+                if err is not None:
+                    self._w2_refuse(429, "Too Many Requests", err)
+                    return
+                caps.admit(host)
+                self._w2_host = host
             self._w2_arm()
 
         def connection_lost(self, exc) -> None:
             self._w2_disarm()
+            if caps is not None and self._w2_host is not None:
+                caps.release(self._w2_host)
+                self._w2_host = None
             super().connection_lost(exc)
 
         def data_received(self, data: bytes) -> None:
@@ -1293,7 +1358,7 @@ def _head_guard(base: type, timeout_s: float | None, max_bytes: int, replies: Co
             if self.cycle is not cycle or self.transport.is_closing():
                 return
             if not self._w2_bytes:  # silence, or the leftover of an answered body: nothing to answer
-                log.info("HTTP: closed a connection idle or trickling for %g s (%s)", timeout_s, self.client)
+                errlog.client_error("HTTP: closed a connection idle or trickling for %g s (%s)", timeout_s, self.client)
                 replies[("connection", "IDLE_CLOSED")] += 1
                 self.transport.close()
                 return
@@ -1326,7 +1391,9 @@ def _protocol_class(http: Any) -> type:
     return import_from_string(HTTP_PROTOCOLS.get(http, http))
 
 
-def _guarded_protocol(http: Any, timeout_s: float | None, max_bytes: int, replies: Counter) -> Any:
+def _guarded_protocol(
+    http: Any, timeout_s: float | None, max_bytes: int, replies: Counter, caps: ConnectionCaps | None = None
+) -> Any:
     """The head-guarded subclass of the protocol `http` names; `http` itself for a protocol the guard does not know
     (its state attributes are uvicorn's h11 and httptools implementations')."""
     base = _protocol_class(http)
@@ -1337,7 +1404,7 @@ def _guarded_protocol(http: Any, timeout_s: float | None, max_bytes: int, replie
     if not any(issubclass(base, k) for k in known):
         log.warning("HTTP: no head timeout or size cap for protocol %s (only uvicorn's h11 and httptools)", base)
         return http
-    return _head_guard(base, timeout_s, max_bytes, replies)
+    return _head_guard(base, timeout_s, max_bytes, replies, caps)
 
 
 class HttpHandle:
@@ -1393,12 +1460,16 @@ def serve_http(
     image_scale: float = IMAGE_SCALE,
     max_image_pixels: int = MAX_IMAGE_PIXELS,
     json_workers: int = JSON_WORKERS,
+    max_connections: int | None = MAX_CONNECTIONS,
+    max_connections_per_client: int | None = MAX_CONNECTIONS_PER_CLIENT,
 ) -> HttpHandle:
     """Start the HTTP transport in its own thread; returns once it accepts connections. Port 0 picks one.
 
     `loop` / `http` are uvicorn's ("auto" = uvloop / httptools when installed, else asyncio / h11; `http` may be a
     protocol class). `header_timeout_s` (None: none) and `max_header_bytes` bound each request head (408 / 431);
-    the other limits are `build_app`'s (see the module docstring for all of them and their defaults)."""
+    `max_connections` / `max_connections_per_client` (per client host; None: no cap) bound open connections (one
+    more is answered 429 with the typed error naming the cap, and closed); the other limits are `build_app`'s (see
+    the module docstring for all of them and their defaults)."""
     import uvicorn
 
     app = build_app(
@@ -1412,7 +1483,8 @@ def serve_http(
         max_image_pixels=max_image_pixels,
         json_workers=json_workers,
     )
-    protocol = _guarded_protocol(http, header_timeout_s, max_header_bytes, app.state.replies)
+    caps = ConnectionCaps(max_connections, max_connections_per_client)
+    protocol = _guarded_protocol(http, header_timeout_s, max_header_bytes, app.state.replies, caps)
     sock = _bind(host, port)
     config = uvicorn.Config(
         app,
