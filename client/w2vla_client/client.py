@@ -45,7 +45,7 @@ import numpy as np
 from w2vla_client import codec, errors
 from w2vla_client.images import needs_resize, resize_uint8
 from w2vla_client.proto.w2vla.v1 import policy_pb2 as pb
-from w2vla_client.transports import Transport, make_transport, parse_address
+from w2vla_client.transports import TLS_SCHEMES, Transport, make_transport, parse_address
 from w2vla_client.types import ActionChunk, Metadata, Observation, Session
 
 log = logging.getLogger("w2vla_client")
@@ -72,6 +72,9 @@ class W2VLAClient:
         grpc_stream: gRPC only: send acts over one long-lived bidirectional `Stream` call (default, the faster
             path) or, with False, as unary `Act` calls (see `w2vla_client.transports.grpc_transport`).
         on_session_recreated: called with the chunk whenever the session had to be re-created.
+        tls: gRPC and HTTP: None (default: TLS only for a `grpcs://` or `https://` URL, checked against the
+            system's CA certificates), False, True, or the path of a PEM file of the CA certificate(s) to check the
+            server's certificate against (for a self-signed certificate: the certificate itself).
     """
 
     # Only on a client made by `w2vla_client.discovery.connect()`: the `ServerEntry` it picked. Typed Any because
@@ -93,16 +96,19 @@ class W2VLAClient:
         instruction: str = "",
         reconnect: bool = True,
         reconnect_timeout_s: Optional[float] = None,
-        backoff_s: Tuple[float, float] = (0.05, 1.0),
+        backoff_s: Tuple[float, float] = (0.05, 0.25),
         max_message_bytes: int = 64 << 20,
         grpc_options: Optional[Sequence[Tuple[str, Any]]] = None,
         grpc_stream: bool = True,
         on_session_recreated: Optional[Callable[[ActionChunk], Any]] = None,
+        tls: Union[bool, str, None] = None,
         _transport: Optional[Transport] = None,
     ) -> None:
         if not timeout_s > 0:
             raise ValueError(f"timeout_s: expected > 0, got {timeout_s}")
         self.transport_name, self.host, self.port = parse_address(host, port, transport)
+        if tls is None:
+            tls = host.strip().split("://", 1)[0].lower() in TLS_SCHEMES if "://" in host else False
         self.timeout_s = float(timeout_s)
         self.resize_images = bool(resize_images)
         self.instruction = instruction
@@ -124,6 +130,7 @@ class W2VLAClient:
                 max_message_bytes=max_message_bytes,
                 grpc_options=grpc_options,
                 grpc_stream=grpc_stream,
+                tls=tls,
             )
         )
         self._lock = threading.RLock()
@@ -222,13 +229,22 @@ class W2VLAClient:
             raise errors.ServerUnavailableError("the client is closed")
 
     # ------------------------------------------------------------------------------------------- act
-    def act(self, obs: ObservationLike, *, timeout_s: Optional[float] = None) -> ActionChunk:
+    def act(
+        self,
+        obs: ObservationLike,
+        *,
+        timeout_s: Optional[float] = None,
+        reconnect_timeout_s: Optional[float] = None,
+    ) -> ActionChunk:
         """One observation in, one action chunk out (`chunk.actions[i]` is for step `chunk.start_step + i`).
 
         `obs` is an `Observation` or a dict `{"images": {view: (H, W, 3) uint8}, "state": (S,), "prompt": str}`
         (also "instruction", and for stateless mode "wrist_history"). The session id and step are the client's.
+        `reconnect_timeout_s` bounds the retrying of this call (default: the client's): a control loop that would
+        rather send a fresh observation than wait with an old one passes a short one (`RealtimeController` does).
         """
         t = self.timeout_s if timeout_s is None else float(timeout_s)
+        budget = self.reconnect_timeout_s if reconnect_timeout_s is None else float(reconnect_timeout_s)
         with self._lock:
             self._check_open()
             o = self._prepare(obs)
@@ -244,15 +260,15 @@ class W2VLAClient:
                 return tr.act(enc, tt)
 
             if o.stateless:  # nothing kept on the server: no session, the observation's own step
-                return self._finish(self._retry(call, "act", t), False)
+                return self._finish(self._retry(call, "act", t, budget), False)
             recreated = resynced = False
             for _ in range(4):
                 if self._session is None:
-                    self._open_session(t)
+                    self._open_session(t, budget)
                 msg.session_id = self._sid
                 msg.step = self._step
                 try:
-                    m = self._retry(call, "act", t)
+                    m = self._retry(call, "act", t, budget)
                 except errors.StepOrderError as e:
                     if e.field == "step" and e.expected.lstrip("-").isdigit() and not resynced:
                         log.warning(
@@ -301,10 +317,12 @@ class W2VLAClient:
                 cb(chunk)
         return chunk
 
-    def _open_session(self, timeout_s: float) -> None:
+    def _open_session(self, timeout_s: float, reconnect_timeout_s: Optional[float] = None) -> None:
         sid = self._sid or self._requested_sid
         s = codec.decode_session(
-            self._retry(lambda t: self._transport.create_session(sid, t), "create session", timeout_s)
+            self._retry(
+                lambda t: self._transport.create_session(sid, t), "create session", timeout_s, reconnect_timeout_s
+            )
         )
         self._session = s
         self._sid = s.session_id
@@ -350,11 +368,15 @@ class W2VLAClient:
         return replace(o, images=images, wrist_history=hist) if changed else o
 
     # ------------------------------------------------------------------------------------------- retries
-    def _retry(self, call: Callable[[float], T], what: str, timeout_s: float) -> T:
-        """`call(deadline)`, retried with backoff while the server is unreachable, for up to reconnect_timeout_s.
+    def _retry(
+        self, call: Callable[[float], T], what: str, timeout_s: float, reconnect_timeout_s: Optional[float] = None
+    ) -> T:
+        """`call(deadline)`, retried with backoff while the server is unreachable, for up to reconnect_timeout_s
+        (default: the client's).
 
         A deadline that passes is not retried (the server may have done the work; the caller decides)."""
-        budget_end = time.monotonic() + self.reconnect_timeout_s
+        budget = self.reconnect_timeout_s if reconnect_timeout_s is None else reconnect_timeout_s
+        budget_end = time.monotonic() + budget
         backoff = self.backoff_s[0]
         while True:
             try:

@@ -15,7 +15,7 @@ transport is made (grpc, zenoh); HTTP uses the standard library.
 
 from __future__ import annotations
 
-from typing import Any, Optional, Sequence, Tuple, TypeVar
+from typing import Any, Optional, Sequence, Tuple, TypeVar, Union
 
 from google.protobuf.message import Message
 
@@ -24,7 +24,8 @@ from w2vla_client.proto.w2vla.v1 import policy_pb2 as pb
 
 TRANSPORTS = ("grpc", "http", "zenoh")
 DEFAULT_PORTS = {"grpc": 50051, "http": 8000, "zenoh": 7447}
-_SCHEMES = {"grpc": "grpc", "http": "http", "tcp": "zenoh", "zenoh": "zenoh"}
+_SCHEMES = {"grpc": "grpc", "grpcs": "grpc", "http": "http", "https": "http", "tcp": "zenoh", "zenoh": "zenoh"}
+TLS_SCHEMES = ("grpcs", "https")  # a URL with one of these turns TLS on (W2VLAClient's tls=True)
 # A reply's message class (the transports parse each reply as the type its call returns).
 M = TypeVar("M", bound=Message)
 
@@ -117,20 +118,30 @@ def make_transport(
     max_message_bytes: int = 64 << 20,
     grpc_options: Optional[Sequence[Tuple[str, Any]]] = None,
     grpc_stream: bool = True,
+    tls: Union[bool, str, None] = None,
 ) -> Transport:
-    """Build a transport; its third-party module is imported here, and a missing one names the extra."""
+    """Build a transport; its third-party module is imported here, and a missing one names the extra. `tls`: None
+    or False = plaintext; True = TLS checked against the system's CA certificates; a path = TLS checked against the
+    CA certificate(s) in that PEM file (a self-signed server certificate is its own CA). gRPC and HTTP only; Zenoh
+    takes TLS from its endpoints and config (`zenoh_connect=["tls/host:7447"]`)."""
     if transport == "grpc":
         try:
             from w2vla_client.transports.grpc_transport import GrpcTransport
         except ImportError as e:  # pragma: no cover - grpcio is a hard dependency
             raise ImportError(f"the gRPC transport needs grpcio: pip install w2vla-client ({e})") from e
         return GrpcTransport(
-            host, port, token=token, max_message_bytes=max_message_bytes, options=grpc_options, stream=grpc_stream
+            host,
+            port,
+            token=token,
+            max_message_bytes=max_message_bytes,
+            options=grpc_options,
+            stream=grpc_stream,
+            tls=tls,
         )
     if transport == "http":
         from w2vla_client.transports.http_transport import HttpTransport
 
-        return HttpTransport(host, port, token=token)
+        return HttpTransport(host, port, token=token, tls=tls)
     if transport == "zenoh":
         try:
             from w2vla_client.transports.zenoh_transport import ZenohTransport
@@ -138,6 +149,8 @@ def make_transport(
             raise ImportError(
                 f"the Zenoh transport needs eclipse-zenoh: pip install 'w2vla-client[zenoh]' ({e})"
             ) from e
+        if tls:
+            raise ValueError("tls: the Zenoh transport takes TLS from its endpoints (zenoh_connect=['tls/host:port'])")
         return ZenohTransport(host, port, token=token, prefix=zenoh_prefix, connect=zenoh_connect)
     raise ValueError(f"transport: expected one of {TRANSPORTS}, got {transport!r}")
 

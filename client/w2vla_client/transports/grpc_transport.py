@@ -117,11 +117,21 @@ class GrpcTransport(Transport):
         max_message_bytes: int = 64 << 20,
         options: Optional[Sequence[Tuple[str, Any]]] = None,
         stream: bool = True,
+        tls: Union[bool, str, None] = None,
     ) -> None:
         self.address = f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
         opts = dict(channel_options(max_message_bytes))
         opts.update(dict(options or ()))
-        self._channel = grpc.insecure_channel(self.address, options=list(opts.items()))
+        if tls:
+            roots = None
+            if isinstance(tls, str):
+                with open(tls, "rb") as f:  # the CA certificate(s) to check the server against
+                    roots = f.read()
+            creds = grpc.ssl_channel_credentials(root_certificates=roots)
+            self._channel = grpc.secure_channel(self.address, creds, options=list(opts.items()))
+        else:
+            self._channel = grpc.insecure_channel(self.address, options=list(opts.items()))
+        self.tls = bool(tls)
         self._rpc: Dict[str, _Unary] = {
             name: self._channel.unary_unary(
                 SERVICE + name, request_serializer=_serialize, response_deserializer=rep.FromString

@@ -18,8 +18,9 @@ from __future__ import annotations
 import http.client
 import json
 import socket
+import ssl
 import threading
-from typing import Dict, Optional, Tuple, Type, overload
+from typing import Dict, Optional, Tuple, Type, Union, overload
 from urllib.parse import quote
 
 from w2vla_client import codec, errors
@@ -65,8 +66,10 @@ def error_from_response(status: int, ctype: str, body: bytes) -> errors.W2VLAErr
 class HttpTransport(Transport):
     name = "http"
 
-    def __init__(self, host: str, port: int, token: Optional[str] = None) -> None:
+    def __init__(self, host: str, port: int, token: Optional[str] = None, tls: Union[bool, str, None] = None) -> None:
         self.host, self.port = host, int(port)
+        # TLS: the system's CA certificates (True) or those of a PEM file (a path), hostname checked
+        self._ssl = ssl.create_default_context(cafile=tls if isinstance(tls, str) else None) if tls else None
         self._headers: Dict[str, str] = {"Accept": PROTO, "Content-Type": PROTO}
         if token:
             self._headers["Authorization"] = f"Bearer {token}"
@@ -76,10 +79,14 @@ class HttpTransport(Transport):
 
     def describe(self) -> str:
         h = f"[{self.host}]" if ":" in self.host else self.host
-        return f"http://{h}:{self.port}"
+        return f"{'https' if self._ssl else 'http'}://{h}:{self.port}"
 
     def _connect(self, timeout_s: float) -> http.client.HTTPConnection:
-        conn = http.client.HTTPConnection(self.host, self.port, timeout=timeout_s)
+        conn: http.client.HTTPConnection
+        if self._ssl is not None:
+            conn = http.client.HTTPSConnection(self.host, self.port, timeout=timeout_s, context=self._ssl)
+        else:
+            conn = http.client.HTTPConnection(self.host, self.port, timeout=timeout_s)
         conn.connect()
         conn.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         return conn

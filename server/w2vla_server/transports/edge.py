@@ -18,9 +18,11 @@ import functools
 import hmac
 import ipaddress
 import logging
+import ssl
 import threading
 import time
 from collections.abc import Callable, Iterable
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, TypeVar
 
 from google.protobuf import descriptor, descriptor_pb2, descriptor_pool, message_factory
@@ -141,6 +143,39 @@ class ClientErrorLog:
             args = (*args, dropped)
         self.log.log(level, msg, *args)
         return True
+
+
+@dataclass(frozen=True)
+class TLSFiles:
+    """A server certificate chain and its private key (PEM files) for the transports that serve TLS: gRPC, HTTP
+    (HTTPS) and the websockets (wss). `w2vla-serve --tls-cert FILE --tls-key FILE`."""
+
+    cert: str
+    key: str
+
+    def read(self) -> tuple[bytes, bytes]:
+        """(certificate chain, key) bytes; OSError naming the file when one is unreadable."""
+        out = []
+        for what, path in (("--tls-cert", self.cert), ("--tls-key", self.key)):
+            try:
+                with open(path, "rb") as f:
+                    out.append(f.read())
+            except OSError as e:
+                raise OSError(f"{what}: cannot read {path!r} ({e.strerror or e})") from None
+        return out[0], out[1]
+
+    def ssl_context(self) -> ssl.SSLContext:
+        """A server-side context (TLS 1.2 or newer) with this certificate loaded."""
+        ctx = ssl.create_default_context(ssl.Purpose.CLIENT_AUTH)
+        ctx.minimum_version = ssl.TLSVersion.TLSv1_2
+        self.read()  # a clear error for an unreadable file first
+        try:
+            ctx.load_cert_chain(self.cert, self.key)
+        except ssl.SSLError as e:
+            raise OSError(
+                f"--tls-cert/--tls-key: {self.cert!r} and {self.key!r} are not a PEM certificate and its key ({e})"
+            ) from None
+        return ctx
 
 
 def error_dict(err: errors.W2VLAError) -> dict[str, str]:
@@ -281,6 +316,7 @@ def decode_observation(data: bytes, what: str = "message") -> Observation:
 __all__ = [
     "DEFAULT_MAX_MESSAGE_BYTES",
     "ClientErrorLog",
+    "TLSFiles",
     "as_typed_error",
     "check_token",
     "client_host",

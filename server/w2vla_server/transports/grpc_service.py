@@ -75,6 +75,7 @@ from w2vla_server.engine.api import EngineAPI
 from w2vla_server.transports.edge import (
     DEFAULT_MAX_MESSAGE_BYTES,
     ClientErrorLog,
+    TLSFiles,
     as_typed_error,
     check_token,
     client_host,
@@ -667,6 +668,7 @@ class GrpcHandle:
         self._engine = engine
         self._gate = gate
         self._stopped = threading.Event()
+        self.tls = False  # serving TLS (`serve_grpc(tls=...)`)
 
     @property
     def limits(self) -> CallLimits | None:
@@ -723,6 +725,7 @@ def serve_grpc(
     max_streams_per_peer: int = 8,
     message_timeout_s: float = 10.0,
     idle_timeout_s: float = 60.0,
+    tls: TLSFiles | None = None,
 ) -> GrpcHandle:
     """Start the gRPC server on host:port (0 = a free port) and return once it listens. `reflection`: serve
     `grpc.reflection.v1alpha` for the policy and health services (`grpcurl 127.0.0.1:50051 list`).
@@ -736,6 +739,9 @@ def serve_grpc(
       `max_streams_per_peer`: its open Stream calls; one address gets at most half the control budget;
     * `message_timeout_s`: a unary call whose request message has not fully arrived this long after its headers
       is cancelled; `idle_timeout_s`: so is a stream that sends no message for this long (0 = never, either).
+
+    `tls`: serve TLS with this certificate and key (clients: `W2VLAClient(host, tls="ca.pem")`, or
+    `grpc.secure_channel`); default plaintext.
 
     grpc's thread pool has a thread for every call the budgets admit plus `SPARE_THREADS` for refusing the
     rest, so an admitted call never queues for a thread."""
@@ -768,12 +774,17 @@ def serve_grpc(
         grpc_reflection.enable_server_reflection(names, server)
     bind = f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
     try:
-        bound = server.add_insecure_port(bind)
+        if tls is None:
+            bound = server.add_insecure_port(bind)
+        else:
+            cert, key = tls.read()
+            bound = server.add_secure_port(bind, grpc.ssl_server_credentials([(key, cert)]))
     except RuntimeError as e:
         raise OSError(f"gRPC: cannot listen on {bind} ({e}); is another server using the port?") from None
     if not bound:
         raise OSError(f"gRPC: cannot listen on {bind}; is another server using the port?")
     handle = GrpcHandle(server, bound, host, hs, engine, gate)
+    handle.tls = tls is not None
     handle.set_serving(False)
     gate.start()
     server.start()

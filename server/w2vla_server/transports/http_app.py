@@ -129,6 +129,7 @@ from w2vla_server.engine.api import EngineAPI
 from w2vla_server.transports.edge import (
     DEFAULT_MAX_MESSAGE_BYTES,
     ClientErrorLog,
+    TLSFiles,
     as_typed_error,
     check_token,
     client_host,
@@ -1410,16 +1411,16 @@ def _guarded_protocol(
 class HttpHandle:
     """A running HTTP server: `.port`, `.url`, `.stop(timeout_s)` (drains in-flight requests first)."""
 
-    def __init__(self, server, thread: threading.Thread, sock: socket.socket, host: str) -> None:
+    def __init__(self, server, thread: threading.Thread, sock: socket.socket, host: str, tls: bool = False) -> None:
         self._server, self._thread, self._sock = server, thread, sock
-        self.host = host
+        self.host, self.tls = host, tls
         self.port: int = sock.getsockname()[1]
         self.app = server.config.app
 
     @property
     def url(self) -> str:
         h = f"[{self.host}]" if ":" in self.host else self.host
-        return f"http://{h}:{self.port}"
+        return f"{'https' if self.tls else 'http'}://{h}:{self.port}"
 
     def stop(self, timeout_s: float = 5.0) -> None:
         if not self._thread.is_alive():
@@ -1462,14 +1463,16 @@ def serve_http(
     json_workers: int = JSON_WORKERS,
     max_connections: int | None = MAX_CONNECTIONS,
     max_connections_per_client: int | None = MAX_CONNECTIONS_PER_CLIENT,
+    tls: TLSFiles | None = None,
 ) -> HttpHandle:
     """Start the HTTP transport in its own thread; returns once it accepts connections. Port 0 picks one.
 
     `loop` / `http` are uvicorn's ("auto" = uvloop / httptools when installed, else asyncio / h11; `http` may be a
     protocol class). `header_timeout_s` (None: none) and `max_header_bytes` bound each request head (408 / 431);
     `max_connections` / `max_connections_per_client` (per client host; None: no cap) bound open connections (one
-    more is answered 429 with the typed error naming the cap, and closed); the other limits are `build_app`'s (see
-    the module docstring for all of them and their defaults)."""
+    more is answered 429 with the typed error naming the cap, and closed); `tls`: serve HTTPS with this certificate
+    and key (uvicorn's `ssl_certfile` / `ssl_keyfile`); the other limits are `build_app`'s (see the module
+    docstring for all of them and their defaults)."""
     import uvicorn
 
     app = build_app(
@@ -1483,6 +1486,8 @@ def serve_http(
         max_image_pixels=max_image_pixels,
         json_workers=json_workers,
     )
+    if tls is not None:
+        tls.ssl_context()  # unreadable or mismatched files: a clear OSError now, not a dead server thread
     caps = ConnectionCaps(max_connections, max_connections_per_client)
     protocol = _guarded_protocol(http, header_timeout_s, max_header_bytes, app.state.replies, caps)
     sock = _bind(host, port)
@@ -1498,6 +1503,7 @@ def serve_http(
         server_header=False,
         ws="none",
         h11_max_incomplete_event_size=max_header_bytes,
+        **({} if tls is None else {"ssl_certfile": tls.cert, "ssl_keyfile": tls.key}),
     )
     server = uvicorn.Server(config)
     thread = threading.Thread(
@@ -1511,7 +1517,7 @@ def serve_http(
             sock.close()
             raise RuntimeError(f"the HTTP server on {host}:{port} did not start (see the log)")
         time.sleep(0.005)
-    handle = HttpHandle(server, thread, sock, host)
+    handle = HttpHandle(server, thread, sock, host, tls is not None)
     log.debug("HTTP listening on %s", handle.url)
     return handle
 

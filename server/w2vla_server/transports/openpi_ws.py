@@ -96,6 +96,7 @@ from w2vla_server.engine.api import EngineAPI
 from w2vla_server.transports.edge import (
     DEFAULT_MAX_MESSAGE_BYTES,
     ClientErrorLog,
+    TLSFiles,
     as_typed_error,
     check_token,
     client_host,
@@ -446,8 +447,11 @@ class WsHandle:
     in-flight requests, then closes every connection with 1001). Built first, then `start(...)`ed, so the
     connection handlers can hold it (`inflight`, `draining`) before the first client arrives."""
 
-    def __init__(self, name: str, host: str, offload_bytes: int | None = DEFAULT_OFFLOAD_BYTES) -> None:
+    def __init__(
+        self, name: str, host: str, offload_bytes: int | None = DEFAULT_OFFLOAD_BYTES, tls: TLSFiles | None = None
+    ) -> None:
         self.name, self.host = name, host
+        self.tls = tls  # serve wss:// with this certificate
         self.offload_bytes = offload_bytes  # frames above are decoded by a worker process (None: never)
         self._workers: ParseWorkers | None = None
         self.port = 0
@@ -537,7 +541,7 @@ class WsHandle:
     @property
     def url(self) -> str:
         h = f"[{self.host}]" if ":" in self.host else self.host
-        return f"ws://{h}:{self.port}"
+        return f"{'wss' if self.tls else 'ws'}://{h}:{self.port}"
 
     def _run(self, handler, process_request, port, max_size) -> None:
         asyncio.set_event_loop(self._loop)
@@ -556,6 +560,7 @@ class WsHandle:
                     ping_timeout=20,
                     close_timeout=5,
                     server_header="w2vla",
+                    ssl=None if self.tls is None else self.tls.ssl_context(),
                 )
 
             self._server = self._loop.run_until_complete(start())
@@ -857,18 +862,19 @@ def serve_openpi(
     max_connections: int | None = DEFAULT_MAX_CONNECTIONS,
     max_connections_per_client: int | None = DEFAULT_MAX_CONNECTIONS_PER_CLIENT,
     idle_timeout_s: float | None = DEFAULT_IDLE_TIMEOUT_S,
+    tls: TLSFiles | None = None,
 ) -> WsHandle:
     """Serve `engine` with openpi's websocket protocol on its own thread; returns once listening (port 0 picks
     one). `key_map` replaces DEFAULT_KEY_MAP (openpi key -> view name / "state" / "instruction" / None); the CLI's
     `--openpi-key KEY=TARGET` entries are merged over DEFAULT_KEY_MAP first. `episode_gap_s`: the pause that starts
     a new episode (None: max(3 s, 2 x H / control_hz); 0: never; see "Episodes" in the module docstring).
     `max_connections`, `max_connections_per_client` (per peer address), `idle_timeout_s` (0 or None: never): see
-    "Limits" in the module docstring."""
+    "Limits" in the module docstring. `tls`: serve wss:// with this certificate and key."""
     md = engine.metadata
     mapper = KeyMapper(key_map, tuple(md.main_views) + tuple(md.wrist_views))
     max_gap_s = episode_gap_of(md, episode_gap_s)
     idle_s = check_limits(max_connections, max_connections_per_client, idle_timeout_s)
-    handle = WsHandle("openpi", host)
+    handle = WsHandle("openpi", host, tls=tls)
 
     async def process_request(conn, request):
         r = http_probe(engine, token, handle, conn, request)

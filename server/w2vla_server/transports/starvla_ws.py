@@ -65,7 +65,7 @@ import numpy as np
 from w2vla_client import errors
 from w2vla_client.types import Observation
 from w2vla_server.engine.api import EngineAPI
-from w2vla_server.transports.edge import ClientErrorLog, as_typed_error, error_dict
+from w2vla_server.transports.edge import ClientErrorLog, TLSFiles, as_typed_error, error_dict
 from w2vla_server.transports.openpi_ws import (
     DEFAULT_IDLE_TIMEOUT_S,
     DEFAULT_MAX_CONNECTIONS,
@@ -341,12 +341,14 @@ def serve_starvla(
     max_connections: int | None = DEFAULT_MAX_CONNECTIONS,
     max_connections_per_client: int | None = DEFAULT_MAX_CONNECTIONS_PER_CLIENT,
     idle_timeout_s: float | None = DEFAULT_IDLE_TIMEOUT_S,
+    tls: TLSFiles | None = None,
 ) -> WsHandle:
     """Serve `engine` in the official W2-VLA server's dialect on its own thread; returns once listening (port 0
     picks one). `image_views`: which view each position of `example["image"]` is (default: main views, then wrist
     views). `actions`: "normalized" (the official reply) or "robot" (robot-unit `actions` as well).
     `unnorm_keys`: `unnorm_key` names accepted besides the checkpoint's own. `max_examples`, `max_connections`,
-    `max_connections_per_client`, `idle_timeout_s` (0 or None: never): see "Limits" in the module docstring."""
+    `max_connections_per_client`, `idle_timeout_s` (0 or None: never): see "Limits" in the module docstring.
+    `tls`: serve wss:// with this certificate and key."""
     if actions not in ACTIONS:
         raise ValueError(f"actions: expected one of {ACTIONS}, got {actions!r}")
     if isinstance(max_examples, bool) or not isinstance(max_examples, int) or max_examples < 1:
@@ -356,7 +358,7 @@ def serve_starvla(
     views = tuple(image_views) if image_views is not None else tuple(md.main_views) + tuple(md.wrist_views)
     known = known_unnorm_keys(engine, tuple(unnorm_keys))
     hello = handshake_metadata(engine, views, actions, tuple(unnorm_keys))
-    handle = WsHandle("starvla", host)
+    handle = WsHandle("starvla", host, tls=tls)
 
     async def process_request(conn, request):
         r = http_probe(engine, token, handle, conn, request)
