@@ -51,13 +51,14 @@ from w2vla_core.data.history import (
     future_clip_indices,
     wrist_loss_weight,
 )
-from w2vla_core.data.lerobot import LeRobotReader
+from w2vla_core.data.lerobot import DatasetError, LeRobotReader
 from w2vla_core.data.normalization import FeatureStats, Normalizer, load_lerobot_stats
 
 logger = logging.getLogger(__name__)
 
 __all__ = [
     "COT_PATH",
+    "DatasetError",
     "W2VLADataset",
     "collate",
     "compute_normalizers",
@@ -113,9 +114,9 @@ def infer_camera_map(camera_keys: Sequence[str], cfg: W2VLAConfig) -> dict[str, 
     for names, pool in ((cfg.wrist_views, wristy), (cfg.main_views, worldy)):
         todo = [v for v in names if v not in out]
         if todo and len(pool) != len(todo):
-            raise ValueError(
+            raise DatasetError(
                 f"camera_map: cannot tell which of the cameras {list(camera_keys)} are the views "
-                f"{todo}; pass camera_map, e.g. " + ",".join(f"{v}={camera_keys[0]}" for v in views)
+                f"{todo}; pass camera_map (--camera-map), e.g. {_camera_map_hint(camera_keys, views, out)}"
             )
         out.update(zip(todo, pool, strict=False))
     return out
@@ -159,6 +160,21 @@ def _stats_slice(stats: FeatureStats, dim: int) -> FeatureStats:
     )
 
 
+def _camera_map_hint(camera_keys: Sequence[str], views: Sequence[str], known: Mapping[str, str]) -> str:
+    """An example VIEW=CAMERA list: the views already matched keep their camera, the others take distinct unused
+    cameras in order (a camera is repeated only when there are fewer cameras than views)."""
+    free = [k for k in camera_keys if k not in known.values()] or list(camera_keys)
+    parts, i = [], 0
+    for v in views:
+        if v in known:
+            key = known[v]
+        else:
+            key = free[i % len(free)]
+            i += 1
+        parts.append(f"{v}={key.rsplit('.', 1)[-1] if key.startswith('observation.images.') else key}")
+    return ",".join(parts)
+
+
 def compute_normalizers(
     reader: LeRobotReader, cfg: W2VLAConfig, *, rows: np.ndarray | None = None, source: str = "auto"
 ) -> dict[str, Normalizer]:
@@ -179,10 +195,26 @@ def compute_normalizers(
                 raise KeyError(f"LeRobot dataset {reader.root}: no {key!r} feature; it has {sorted(reader.features)}")
             stats = FeatureStats.from_array(np.zeros((1, dim)))
         else:
-            use_meta = source == "meta" or (source == "auto" and reader.stats is not None and key in reader.stats)
-            if use_meta:
+            has_meta = reader.stats is not None and key in reader.stats
+            if source == "meta" and not has_meta:
+                what = "does not exist" if reader.stats is None else f"has no {key!r} entry"
+                raise DatasetError(
+                    f"stats_source 'meta' (--stats-source meta): expected LeRobot statistics in "
+                    f"{Path(reader.root) / 'meta' / 'stats.json'}, it {what}; use 'compute' (from the training rows) "
+                    "or 'auto'"
+                )
+            if source == "meta" or (source == "auto" and has_meta):
                 stats = load_lerobot_stats(reader.root, keys=(key,))[key]
             else:
+                if source == "auto":
+                    why = "does not exist" if reader.stats is None else f"has no {key!r} entry"
+                    logger.warning(
+                        "normalization: %s %s; computing the %s statistics from the %s rows instead",
+                        Path(reader.root) / "meta" / "stats.json",
+                        why,
+                        key,
+                        "selected" if rows is not None else "dataset's",
+                    )
                 x = reader.column(key)
                 x = x if rows is None else x[rows]
                 stats = FeatureStats.from_array(x.reshape(x.shape[0], -1))
@@ -234,15 +266,23 @@ class W2VLADataset(torch.utils.data.Dataset):
         r = self.reader
         cams = r.camera_keys
         self.camera_map = dict(camera_map) if camera_map is not None else infer_camera_map(cams, cfg)
-        for view in dict.fromkeys(cfg.vlm_views + cfg.wrist_views):
+        all_views = list(dict.fromkeys(cfg.vlm_views + cfg.wrist_views))
+        unknown = [v for v in self.camera_map if v not in all_views]
+        if unknown:
+            raise DatasetError(
+                f"camera_map (--camera-map): unknown views {unknown}; expected exactly the views {all_views}, "
+                f"got {self.camera_map}"
+            )
+        for view in all_views:
             if view not in self.camera_map:
-                raise ValueError(
-                    f"camera_map: expected an entry for view {view!r} (views {list(cfg.vlm_views)} + "
+                raise DatasetError(
+                    f"camera_map (--camera-map): expected an entry for view {view!r} (views {list(cfg.vlm_views)} + "
                     f"wrist {list(cfg.wrist_views)}), got {self.camera_map}"
                 )
             if self.camera_map[view] not in cams:
-                raise ValueError(
-                    f"camera_map[{view!r}]: expected one of the dataset's cameras {cams}, got {self.camera_map[view]!r}"
+                raise DatasetError(
+                    f"camera_map[{view!r}] (--camera-map): expected one of the dataset's cameras {cams}, "
+                    f"got {self.camera_map[view]!r}"
                 )
         if not r.has(ACTION_KEY):
             raise KeyError(f"LeRobot dataset {r.root}: no {ACTION_KEY!r} feature; it has {sorted(r.features)}")

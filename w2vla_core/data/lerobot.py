@@ -44,7 +44,12 @@ import numpy as np
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["EpisodeInfo", "LeRobotReader", "VideoFrameCache"]
+__all__ = ["DatasetError", "EpisodeInfo", "LeRobotReader", "VideoFrameCache"]
+
+
+class DatasetError(ValueError):
+    """The dataset and the options given for it do not fit (a camera map, a stats source): the user's input, not
+    our fault, so the CLIs print its one-line message and exit with status 2 instead of a traceback."""
 
 
 @dataclass(frozen=True)
@@ -119,40 +124,62 @@ class VideoFrameCache:
                     f"(nearest frame {n} at {n / fps:.6f}s, tolerance {tolerance_s}s)"
                 )
         missing = sorted({n for n in want if (path, n) not in self._frames})
-        if missing:
-            self._decode(path, missing, fps, tolerance_s)
+        # The frames this call decodes are also kept here: a call wanting more frames than the LRU holds would
+        # otherwise find its first ones evicted by its last ones.
+        got = self._decode(path, missing, fps, tolerance_s) if missing else {}
         out = []
         for n in want:
             f = self._frames.get((path, n))
+            if f is not None:
+                self._frames.move_to_end((path, n))
+            else:
+                f = got.get(n)
             if f is None:
                 raise ValueError(
                     f"video {path}: no frame at {n / fps:.6f}s (frame {n}) within {tolerance_s}s; "
                     "the file is shorter than its episode metadata says"
                 )
-            self._frames.move_to_end((path, n))
             out.append(f)
         return np.stack(out)
 
-    def _decode(self, path: str, missing: list[int], fps: float, tolerance_s: float) -> None:
+    def _decode(self, path: str, missing: list[int], fps: float, tolerance_s: float) -> dict[int, np.ndarray]:
+        """Decode the ``missing`` frame numbers (sorted) plus the read-ahead; returns the missing ones.
+
+        Seeks to the keyframe before the first missing frame and decodes forward. With B-frames (HEVC, h264 with
+        B-frames) a frame shown just before a keyframe can come after it in decode order, and a decoder that starts
+        at that keyframe drops it (HEVC's leading pictures); when the first frame decoded lies past a frame still
+        needed, the seek goes back further (1, 2, 4, ... frames) and decodes forward again, down to the start."""
         c = self._container(path)
         stream = c.streams.video[0]
         first, last = missing[0], missing[-1] + self.readahead
         need = set(missing)
+        got: dict[int, np.ndarray] = {}
         tb = stream.time_base
-        # Seek to the keyframe at or before the first missing frame (PTS in the stream's time base).
-        c.seek(int(first / fps / tb), stream=stream, backward=True, any_frame=False)
-        for frame in c.decode(stream):
-            if frame.pts is None:
-                continue
-            n = round(float(frame.pts * tb) * fps)
-            if abs(n / fps - float(frame.pts * tb)) > tolerance_s:
-                continue
-            if n >= first:
-                self._put((path, n), frame.to_ndarray(format="rgb24"))
-                self.decoded += 1
-                need.discard(n)
-            if n >= last and not need:
-                break
+        back = 0
+        while True:
+            start = max(0, first - back)
+            # The keyframe at or before `start` (PTS in the stream's time base).
+            c.seek(int(start / fps / tb), stream=stream, backward=True, any_frame=False)
+            lowest = None
+            for frame in c.decode(stream):
+                if frame.pts is None:
+                    continue
+                n = round(float(frame.pts * tb) * fps)
+                if abs(n / fps - float(frame.pts * tb)) > tolerance_s:
+                    continue
+                lowest = n if lowest is None else min(lowest, n)
+                if n >= first and (n in need or (path, n) not in self._frames):
+                    img = frame.to_ndarray(format="rgb24")
+                    self._put((path, n), img)
+                    self.decoded += 1
+                    if n in need:
+                        got[n] = img
+                        need.discard(n)
+                if n >= last and not need:
+                    break
+            if not need or start == 0 or lowest is None or lowest <= min(need):
+                return got
+            back = max(1, 2 * back)
 
     def close(self) -> None:
         for c in self._containers.values():

@@ -98,6 +98,24 @@ def build_parser() -> argparse.ArgumentParser:
         "e.g. a state encoder it lacks, keep their fresh init)",
     )
     a(
+        "--vlm-path",
+        metavar="DIR",
+        help="local Qwen3-VL folder (weights, config, tokenizer); sets vlm.pretrained_path. Required for every "
+        "model but the tiny preset unless --allow-random-init",
+    )
+    a(
+        "--wrist-checkpoint",
+        metavar="PATH",
+        help="local V-JEPA 2.1 encoder .pt (key ema_encoder) or transformers VJEPA2 folder; sets "
+        "wrist_encoder.checkpoint. Required like --vlm-path",
+    )
+    a(
+        "--allow-random-init",
+        action="store_true",
+        help="train a model other than the tiny preset from random weights (a random Qwen3-VL with a byte-level "
+        "tokenizer, a random frozen V-JEPA) instead of refusing",
+    )
+    a(
         "--set",
         dest="model_set",
         metavar="KEY=VALUE",
@@ -288,14 +306,32 @@ def main(argv: list[str] | None = None) -> int:
     if getattr(ns, "ckpt", None):
         if not tc.eval_wrist:
             parser.error("--ckpt is for evaluation: add --eval-wrist (training writes its checkpoint to --out)")
-        print(json.dumps(_eval_only(ns, tc)))
+        from w2vla_core.data.lerobot import DatasetError
+
+        try:
+            doc = _eval_only(ns, tc)
+        except DatasetError as exc:
+            print(f"w2vla-train: error: {exc}", file=sys.stderr)
+            return 2
+        print(json.dumps(doc))
         return 0
     if not tc.dataset:
         parser.error("--dataset PATH is required (or 'dataset' in --config)")
 
-    from w2vla_core.train.trainer import train
+    from w2vla_core.data.lerobot import DatasetError
+    from w2vla_core.pretrained import RandomInitError
+    from w2vla_core.train.trainer import check_weights_source, train
 
-    result = train(tc)
+    try:
+        check_weights_source(tc)  # reads config files only, before the dataset or any weights: seconds
+    except (RandomInitError, ValueError, FileNotFoundError) as exc:  # the model config or paths the user gave
+        print(f"w2vla-train: error: {exc}", file=sys.stderr)
+        return 2
+    try:
+        result = train(tc)
+    except DatasetError as exc:  # the dataset and its options do not fit: one line, no traceback
+        print(f"w2vla-train: error: {exc}", file=sys.stderr)
+        return 2
     if result.model is not None and _is_main():
         doc = {
             **result.losses,

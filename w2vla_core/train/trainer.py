@@ -56,7 +56,9 @@ logger = logging.getLogger(__name__)
 __all__ = [
     "TrainConfig",
     "TrainResult",
+    "base_model_config",
     "build_model_config",
+    "check_weights_source",
     "fp32_master_weights",
     "resolve_mixed_precision",
     "train",
@@ -84,6 +86,13 @@ class TrainConfig:
     init_weights: str | None = None
     # Nested overrides of the model config, e.g. {"action_head": {"state_dim": 0}, "history_stride": 2}.
     model: Mapping[str, Any] = field(default_factory=dict)
+    # Local Qwen3-VL folder (sets vlm.pretrained_path): its weights, config and tokenizer.
+    vlm_path: str | None = None
+    # Local V-JEPA 2.1 encoder .pt (key ema_encoder) or transformers VJEPA2 folder (sets wrist_encoder.checkpoint).
+    wrist_checkpoint: str | None = None
+    # Train a model other than the tiny preset without vlm_path / wrist_checkpoint (random weights, byte-level
+    # tokenizer); without it such a run is refused before any work (w2vla_core.pretrained.check_pretrained_paths).
+    allow_random_init: bool = False
     # Optimizer steps to train for (the total; a resumed run continues up to it).
     steps: int = 1000
     # Samples per micro-batch per process.
@@ -256,12 +265,35 @@ def _load_model_config(path: str) -> W2VLAConfig:
     return W2VLAConfig.from_dict(doc)
 
 
-def build_model_config(tc: TrainConfig, reader: LeRobotReader, *, has_cot: bool) -> W2VLAConfig:
-    """The model config of a run: preset/file + overrides, then the dataset's action dim and fps, the loss
-    overrides, and lambda_cot = 0 when there is no CoT."""
+def base_model_config(tc: TrainConfig) -> W2VLAConfig:
+    """Preset/file + overrides + the pretrained paths (vlm_path, wrist_checkpoint); no dataset needed."""
     cfg = _load_model_config(tc.model_config) if tc.model_config else get_config(tc.preset)
     if tc.model:
         cfg = W2VLAConfig.from_dict(_merge(cfg.to_dict(), tc.model))
+    if tc.vlm_path:
+        cfg = dataclasses.replace(cfg, vlm=dataclasses.replace(cfg.vlm, pretrained_path=tc.vlm_path))
+    if tc.wrist_checkpoint:
+        we = dataclasses.replace(cfg.wrist_encoder, checkpoint=tc.wrist_checkpoint)
+        cfg = dataclasses.replace(cfg, wrist_encoder=we)
+    return cfg
+
+
+def check_weights_source(tc: TrainConfig) -> W2VLAConfig:
+    """Refuse (RandomInitError, one line) a run whose model would start from random paper-size weights: a config
+    other than the tiny preset without vlm_path / wrist_checkpoint, unless allow_random_init, --init-weights or a
+    resume gives the weights. Cheap: reads config files only. Returns the base model config."""
+    from w2vla_core.pretrained import check_pretrained_paths
+
+    cfg = base_model_config(tc)
+    weights_elsewhere = bool(tc.init_weights) or _resolve_resume(tc) is not None
+    check_pretrained_paths(cfg, allow_random_init=tc.allow_random_init or weights_elsewhere)
+    return cfg
+
+
+def build_model_config(tc: TrainConfig, reader: LeRobotReader, *, has_cot: bool) -> W2VLAConfig:
+    """The model config of a run: preset/file + overrides, then the dataset's action dim and fps, the loss
+    overrides, and lambda_cot = 0 when there is no CoT."""
+    cfg = base_model_config(tc)
     ah = cfg.action_head
     if "action" not in reader.features:
         raise KeyError(f"LeRobot dataset {reader.root}: no 'action' feature; it has {sorted(reader.features)}")
@@ -421,6 +453,22 @@ class _Metrics:
 
 
 # ----------------------------------------------------------------------------------------------------- train
+def _release_accelerator_state(mixed_precision: str) -> None:
+    """Let a second `train()` in the same process (a notebook, the tests) pick another mixed precision.
+
+    Accelerate keeps one process-wide `AcceleratorState` and refuses a new `Accelerator` whose mixed precision differs
+    from the first one's. In a single process nothing else holds that state once a run has returned, so it is cleared;
+    a distributed launch (several processes) is left alone: its state is set once per process."""
+    from accelerate.state import AcceleratorState, PartialState
+
+    shared = AcceleratorState._shared_state
+    if not shared or shared.get("_mixed_precision") == mixed_precision:
+        return
+    if PartialState._shared_state.get("num_processes", 1) > 1:
+        return
+    AcceleratorState._reset_state()
+
+
 def train(tc: TrainConfig) -> TrainResult:
     """Train (or resume) a W2-VLA on a LeRobot dataset; writes the checkpoint folder ``tc.out``."""
     from accelerate import Accelerator
@@ -430,6 +478,7 @@ def train(tc: TrainConfig) -> TrainResult:
 
     if not tc.dataset:
         raise ValueError("train.dataset: expected a LeRobot v3 dataset folder, got ''")
+    check_weights_source(tc)
     if tc.device == "cuda" and not torch.cuda.is_available():
         raise ValueError("train.device: 'cuda' requested but torch sees no CUDA device")
     use_cuda = tc.device == "cuda" or (tc.device == "auto" and torch.cuda.is_available())
@@ -458,6 +507,7 @@ def train(tc: TrainConfig) -> TrainResult:
     find_unused = {"on": True, "off": False}.get(tc.ddp_find_unused)
     if find_unused is None:
         find_unused = cfg.loss.lambda_wrist == 0 or (cfg.loss.lambda_cot == 0 and not cfg.vlm.tie_word_embeddings)
+    _release_accelerator_state(mp)
     accelerator = Accelerator(
         cpu=not use_cuda,
         mixed_precision=mp,
