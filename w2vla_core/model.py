@@ -16,15 +16,17 @@ Losses: L = L_act + lambda_cot L_cot + lambda_wrist L_wrist, with L_wrist = |Z_h
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import torch
 from torch import nn
 
 from w2vla_core.action_head.flow_head import FlowMatchingActionHead
+from w2vla_core.action_head.rtc import Guide, sample_guided
 from w2vla_core.adapter.qformer import WristContextAdapter
 from w2vla_core.batch import Batch
 from w2vla_core.config import W2VLAConfig, get_config
@@ -199,11 +201,40 @@ class W2VLA(nn.Module):
         num_steps: int | None = None,
         noise: torch.Tensor | None = None,
         generator: torch.Generator | None = None,
+        guides: Sequence[Guide | None] | None = None,
+        autocast: torch.dtype | None = None,
+        mark: Callable[[str], None] | None = None,
     ) -> torch.Tensor:
-        """Normalized action chunk (B, H_a, A): one VLM forward over [V, P, I, Q], no CoT decoding, no future frames."""
+        """Normalized action chunk (B, H_a, A) float32: one VLM forward over [V, P, I, Q], no CoT decoding, no future
+        frames, then the action head's Euler integration (compiled when `action_head.compile_sampler` was called).
+
+        The one inference path: the server's engine and the benchmarks call it. `guides[i]` (an RTC `Guide`, or None)
+        switches sample i to RTC-guided sampling over the same encoded context (`w2vla_core.action_head.rtc`).
+        `autocast` (torch.bfloat16 / torch.float16) runs the forward under `torch.autocast` in that dtype, for
+        weights cast to it (float32 or None: no autocast). `mark(stage)` is called after "vlm", "wrist_encoder",
+        "predictor_adapter" (see `encode`) and "action_head" (a timing hook; it may synchronize the device).
+        """
         batch.validate(self.cfg)
-        enc = self.encode(batch, with_cot=False)
-        state = None if batch.state is None else batch.state.to(self.device)
-        return self.action_head.sample(
-            enc.context, enc.context_mask, state=state, num_steps=num_steps, noise=noise, generator=generator
-        )
+        use_autocast = autocast is not None and autocast != torch.float32
+        ctx = torch.autocast(self.device.type, dtype=autocast) if use_autocast else contextlib.nullcontext()
+        with ctx:
+            enc = self.encode(batch, with_cot=False, mark=mark)
+            state = None if batch.state is None else batch.state.to(self.device)
+            if guides is None or all(g is None for g in guides):
+                out = self.action_head.sample(
+                    enc.context, enc.context_mask, state=state, num_steps=num_steps, noise=noise, generator=generator
+                )
+            else:
+                out = sample_guided(
+                    self.action_head,
+                    enc.context,
+                    enc.context_mask,
+                    state,
+                    guides,
+                    num_steps=num_steps or self.cfg.action_head.num_inference_steps,
+                    noise=noise,
+                    generator=generator,
+                )
+        if mark:
+            mark("action_head")
+        return out.float()

@@ -25,7 +25,7 @@ import argparse
 import logging
 import os
 
-from w2vla_server.config import RTC_SCHEDULES, STARVLA_ACTIONS, ServerConfig
+from w2vla_server.config import COMPILE_MODES, DTYPES, RTC_SCHEDULES, STARVLA_ACTIONS, ServerConfig
 
 log = logging.getLogger("w2vla_server")
 
@@ -68,6 +68,7 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--model-id", default="", help="model id reported in Metadata")
     m.add_argument("--seed", type=int, help="derive each request's noise from (seed, session, step): reproducible")
     m.add_argument("--no-warmup", action="store_true", help="skip the warm-up forwards")
+    add_precision_args(ap)
     t = ap.add_argument_group("transports (N = port, 0 = a free port)")
     t.add_argument("--host", default=d.host, help="bind address (default: 127.0.0.1, loopback only)")
     t.add_argument("--grpc-port", type=_port, default=d.grpc_port, help="gRPC port (default: 50051)")
@@ -136,6 +137,20 @@ def build_parser() -> argparse.ArgumentParser:
         default=d.http_json_workers,
         metavar="N",
         help=f"HTTP: processes parsing large JSON bodies off the event loop (default {d.http_json_workers}; 0 = a thread)",
+    )
+    t.add_argument(
+        "--http-max-connections",
+        type=int,
+        default=d.http_max_connections,
+        metavar="N",
+        help=f"HTTP: open connections in all; one more gets 429 and is closed (default {d.http_max_connections})",
+    )
+    t.add_argument(
+        "--http-max-connections-per-client",
+        type=int,
+        default=d.http_max_connections_per_client,
+        metavar="N",
+        help=f"HTTP: open connections of one client host (default {d.http_max_connections_per_client})",
     )
     t.add_argument(
         "--openpi-episode-gap-s",
@@ -212,6 +227,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="bearer token every transport requires (default: $W2VLA_TOKEN; unset = no auth)",
     )
     t.add_argument(
+        "--tls-cert",
+        metavar="PEM",
+        help="serve TLS on gRPC, HTTP and the websockets with this certificate chain (needs --tls-key)",
+    )
+    t.add_argument("--tls-key", metavar="PEM", help="the private key of --tls-cert")
+    t.add_argument(
         "--max-message-mb",
         type=float,
         default=d.max_message_bytes / 2**20,
@@ -261,6 +282,41 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def add_precision_args(ap: argparse.ArgumentParser) -> None:
+    """--dtype and --compile (docs/serving.md, "Dtype and compiling")."""
+    p = ap.add_argument_group("dtype and compiling")
+    p.add_argument(
+        "--dtype",
+        choices=("auto", *DTYPES),
+        default="auto",
+        help="weights and compute dtype: every weight is cast to it and the forward runs under torch.autocast; "
+        "chunks stay float32 on the wire (default auto: bfloat16 on CUDA, float32 on CPU)",
+    )
+    p.add_argument(
+        "--compile",
+        action="store_true",
+        help="torch.compile the action head's Euler loop at warm-up (CUDA: CUDA graphs, mode reduce-overhead)",
+    )
+    p.add_argument(
+        "--compile-mode",
+        choices=COMPILE_MODES,
+        help="torch.compile mode, implies --compile (default: reduce-overhead on CUDA, default on CPU; "
+        "reduce-overhead and max-autotune record CUDA graphs and need CUDA)",
+    )
+    p.add_argument(
+        "--compile-backend",
+        default=ServerConfig().compile_backend,
+        help="torch.compile backend, implies --compile (default inductor; aot_eager / eager trace without code generation)",
+    )
+
+
+def resolve_dtype(name: str, device: str) -> str:
+    """--dtype auto -> bfloat16 on CUDA, float32 elsewhere."""
+    if name != "auto":
+        return name
+    return "bfloat16" if device.startswith("cuda") else "float32"
+
+
 def _pair(s: str) -> tuple[str, str]:
     key, sep, target = s.partition("=")
     if not sep or not key:
@@ -295,7 +351,12 @@ def _http_port(a: argparse.Namespace) -> int | None:
 
 
 def config_from_args(a: argparse.Namespace) -> ServerConfig:
+    device = resolve_device(a.device)
     return ServerConfig(
+        dtype=resolve_dtype(a.dtype, device),
+        compile=a.compile or a.compile_mode is not None or a.compile_backend != ServerConfig().compile_backend,
+        compile_mode=a.compile_mode,
+        compile_backend=a.compile_backend,
         host=a.host,
         grpc_port=None if a.no_grpc else a.grpc_port,
         http_port=_http_port(a),
@@ -311,6 +372,10 @@ def config_from_args(a: argparse.Namespace) -> ServerConfig:
         http_header_timeout_s=a.http_header_timeout_s,
         http_body_timeout_s=a.http_body_timeout_s,
         http_json_workers=a.http_json_workers,
+        http_max_connections=a.http_max_connections,
+        http_max_connections_per_client=a.http_max_connections_per_client,
+        tls_cert=a.tls_cert,
+        tls_key=a.tls_key,
         starvla_port=a.starvla_port,
         starvla_actions=a.starvla_actions,
         starvla_unnorm_keys=tuple(a.starvla_unnorm_key),
@@ -322,7 +387,7 @@ def config_from_args(a: argparse.Namespace) -> ServerConfig:
         zenoh_listen=tuple(a.zenoh_listen),
         zenoh_connect=tuple(a.zenoh_connect),
         zenoh_prefix=a.zenoh_prefix,
-        device=resolve_device(a.device),
+        device=device,
         max_batch=a.max_batch,
         max_wait_ms=a.max_wait_ms,
         max_queue=a.max_queue,

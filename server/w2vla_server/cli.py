@@ -70,6 +70,8 @@ def main(argv: list[str] | None = None) -> int:
             step=args.step,
             unnorm_key=args.unnorm_key,
             base_vlm=args.base_vlm,
+            device=cfg.device,
+            dtype=cfg.dtype,
         )
         engine = Engine(model, cfg)
     except (OSError, ValueError) as e:

@@ -19,6 +19,11 @@ from typing import Any
 
 RTC_SCHEDULES = ("exp", "linear", "ones", "zeros")
 STARVLA_ACTIONS = ("normalized", "robot")
+# Serving dtypes (`ServerConfig.dtype`, `w2vla-serve --dtype`) and torch.compile modes of the action head's Euler loop
+# (`compile_mode`; the last two record CUDA graphs, CUDA only: w2vla_core.action_head.flow_head.COMPILE_MODES).
+DTYPES = ("float32", "bfloat16", "float16")
+COMPILE_MODES = ("default", "max-autotune-no-cudagraphs", "reduce-overhead", "max-autotune")
+CUDA_GRAPH_MODES = ("reduce-overhead", "max-autotune")
 # The largest request any transport accepts (ServerConfig.max_message_bytes, `--max-message-mb`).
 DEFAULT_MAX_MESSAGE_BYTES = 32 * 1024 * 1024
 # Unset per-client quotas are this fraction of the global cap: 16 of 64 sessions, 32 of 128 connections.
@@ -92,8 +97,21 @@ class ServerConfig:
     http_body_timeout_s: float = 30.0
     # Processes that parse large JSON act bodies off the event loop (json.loads holds the GIL); 0 = a thread.
     http_json_workers: int = 1
+    # Open HTTP connections in all and of one client host; one more is answered 429 (typed error) and closed.
+    http_max_connections: int = 256
+    http_max_connections_per_client: int = 64
     # Torch device of the model ("cpu", "cuda", "cuda:1").
     device: str = "cpu"
+    # Weights and compute dtype: "float32", or "bfloat16" / "float16" (every weight cast to it, the forward under
+    # torch.autocast in it). Chunks leave the engine as float32 whatever this is.
+    dtype: str = "float32"
+    # torch.compile the action head's Euler loop (all steps in one graph) at warm-up.
+    compile: bool = False
+    # Its torch.compile mode; None = "reduce-overhead" (CUDA graphs) on CUDA, "default" elsewhere. The CUDA-graph
+    # modes need a CUDA device.
+    compile_mode: str | None = None
+    # Its torch.compile backend: "inductor" (generated kernels); "aot_eager" / "eager" trace only (tests).
+    compile_backend: str = "inductor"
     # Most requests one forward pass takes (across sessions).
     max_batch: int = 8
     # Longest a queued request waits for batch-mates, ms (skipped when every recently active session is in).
@@ -114,6 +132,10 @@ class ServerConfig:
     recreate_sessions: bool = False
     # Bearer token every transport requires (`authorization: Bearer <token>`); None = no auth.
     token: str | None = None
+    # TLS for gRPC, HTTP (HTTPS) and the websocket transports (wss): the server's certificate chain and private key,
+    # PEM files; both or neither. Zenoh has its own TLS endpoints (tls/<host>:<port> with its config).
+    tls_cert: str | None = None
+    tls_key: str | None = None
     # Euler steps of the flow-matching head; None = the checkpoint's `action_head.num_inference_steps`.
     num_steps: int | None = None
     # Base seed: when set, each request's noise is derived from (seed, session id, step), so replies are
@@ -192,6 +214,33 @@ class ServerConfig:
             v = getattr(self, name)
             _check(math.isfinite(v) and v >= 0, name, v, "seconds >= 0 (0 = no deadline)")
         _check(self.http_json_workers >= 0, "http_json_workers", self.http_json_workers, ">= 0")
+        for name in ("http_max_connections", "http_max_connections_per_client"):
+            _check(getattr(self, name) >= 1, name, getattr(self, name), "an int >= 1")
+        _check(
+            (self.tls_cert is None) == (self.tls_key is None),
+            "tls_cert" if self.tls_cert is None else "tls_key",
+            None,
+            "both tls_cert and tls_key (--tls-cert, --tls-key) or neither",
+        )
+        _check(self.dtype in DTYPES, "dtype", self.dtype, f"one of {DTYPES}")
+        _check(
+            self.compile_mode is None or self.compile_mode in COMPILE_MODES,
+            "compile_mode",
+            self.compile_mode,
+            f"None (by device) or one of {COMPILE_MODES}",
+        )
+        _check(
+            isinstance(self.compile_backend, str) and bool(self.compile_backend),
+            "compile_backend",
+            self.compile_backend,
+            "a torch.compile backend name (inductor, aot_eager, eager)",
+        )
+        _check(
+            not (self.compile_mode in CUDA_GRAPH_MODES and not self.device.startswith("cuda")),
+            "compile_mode",
+            self.compile_mode,
+            f"a mode without CUDA graphs on device {self.device!r} ({CUDA_GRAPH_MODES} need a CUDA device)",
+        )
         _check(self.max_batch >= 1, "max_batch", self.max_batch, ">= 1")
         _check(math.isfinite(self.max_wait_ms) and self.max_wait_ms >= 0, "max_wait_ms", self.max_wait_ms, ">= 0")
         _check(self.max_queue >= 1, "max_queue", self.max_queue, ">= 1")
@@ -253,6 +302,13 @@ class ServerConfig:
             v = getattr(self, name)
             _check(math.isfinite(v) and v >= 0, name, v, "seconds >= 0 (0 = never)")
         _check(self.drain_timeout_s >= 0, "drain_timeout_s", self.drain_timeout_s, ">= 0")
+
+    @property
+    def compile_mode_in_force(self) -> str:
+        """The torch.compile mode the engine uses when `compile` is set (`compile_mode`, else by device)."""
+        if self.compile_mode is not None:
+            return self.compile_mode
+        return "reduce-overhead" if self.device.startswith("cuda") and self.compile_backend == "inductor" else "default"
 
     @property
     def sessions_per_client(self) -> int:

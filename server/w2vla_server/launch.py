@@ -93,9 +93,20 @@ def _call(fn: Any, engine: Any, cfg: ServerConfig, kwargs: dict[str, Any]) -> An
     return fn(engine, **{k: v for k, v in kwargs.items() if k in params})
 
 
+def tls_files(cfg: ServerConfig) -> Any:
+    """`edge.TLSFiles` of `--tls-cert/--tls-key`, or None (plain TCP)."""
+    if cfg.tls_cert is None or cfg.tls_key is None:
+        return None
+    from w2vla_server.transports.edge import TLSFiles
+
+    return TLSFiles(cfg.tls_cert, cfg.tls_key)
+
+
 def transport_kwargs(name: str, cfg: ServerConfig) -> dict[str, Any]:
     """The keyword arguments each `serve_*` function gets from the config."""
-    common = {"host": cfg.host, "token": cfg.token}
+    common: dict[str, Any] = {"host": cfg.host, "token": cfg.token}
+    if name in ("grpc", "http", "openpi", "starvla"):
+        common["tls"] = tls_files(cfg)
     if name == "grpc":
         return {
             **common,
@@ -117,6 +128,8 @@ def transport_kwargs(name: str, cfg: ServerConfig) -> dict[str, Any]:
             "header_timeout_s": cfg.http_header_timeout_s or None,
             "body_timeout_s": cfg.http_body_timeout_s or None,
             "json_workers": cfg.http_json_workers,
+            "max_connections": cfg.http_max_connections,
+            "max_connections_per_client": cfg.http_max_connections_per_client,
         }
     if name == "zenoh":
         listen = list(cfg.zenoh_listen) or [f"tcp/{cfg.host}:7447"]
@@ -225,14 +238,14 @@ def load_model(
 
     `ckpt` is our checkpoint folder or an official W2-VLA run directory; `step`, `unnorm_key` and `base_vlm`
     choose the step file, the dataset statistics and the local Qwen3-VL folder of an official one. `device` and
-    `dtype` ("float32" / "bfloat16"; None = as stored) place the model; a random preset is built straight on the
+    `dtype` ("float32" / "bfloat16" / "float16"; None = as stored) place the model; a random preset is built straight on the
     device (no host copy of a 4.97B model). `bundled=False`: random weights even where a bundled checkpoint of the
     preset exists."""
     import torch
 
     from w2vla_core.checkpoint import load_checkpoint
 
-    torch_dtype = {"float32": torch.float32, "bfloat16": torch.bfloat16, None: None}[dtype]
+    torch_dtype = None if dtype is None else getattr(torch, dtype)
     if ckpt:
         ck = load_checkpoint(ckpt, step=step, unnorm_key=unnorm_key, base_vlm=base_vlm)
         _place(ck.model, device, torch_dtype)

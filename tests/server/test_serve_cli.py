@@ -271,3 +271,38 @@ def test_grpc_admission_limits_reach_the_transport():
     assert (d["max_calls_per_peer"], d["max_streams_per_peer"], d["max_control_calls"]) == (16, 8, 16)
     with pytest.raises(ValueError, match="grpc_max_streams_per_peer: expected an int >= 1"):
         cli_args.config_from_args(parse(["--grpc-max-streams-per-peer", "0"]))
+
+
+def test_http_connection_caps_and_tls_flags_reach_the_transports(tmp_path):
+    parse = cli_args.build_parser().parse_args
+    argv = ["--http-port", "0", "--http-max-connections", "32", "--http-max-connections-per-client", "4"]
+    kw = launch.transport_kwargs("http", cli_args.config_from_args(parse(argv)))
+    assert (kw["max_connections"], kw["max_connections_per_client"], kw["tls"]) == (32, 4, None)
+    d = launch.transport_kwargs("http", cli_args.config_from_args(parse(["--http-port", "0"])))
+    assert (d["max_connections"], d["max_connections_per_client"]) == (256, 64)
+    with pytest.raises(ValueError, match="http_max_connections_per_client: expected an int >= 1"):
+        cli_args.config_from_args(parse(["--http-max-connections-per-client", "0"]))
+
+    cert, key = str(tmp_path / "c.pem"), str(tmp_path / "k.pem")
+    cfg = cli_args.config_from_args(parse(["--openpi-port", "0", "--tls-cert", cert, "--tls-key", key]))
+    for name in ("grpc", "http", "openpi", "starvla"):
+        tls = launch.transport_kwargs(name, cfg)["tls"]
+        assert (tls.cert, tls.key) == (cert, key)
+    assert "tls" not in launch.transport_kwargs("zenoh", cfg)
+    with pytest.raises(ValueError, match="tls_key: expected both tls_cert and tls_key"):
+        cli_args.config_from_args(parse(["--tls-cert", cert]))
+
+
+def test_an_unreadable_tls_file_is_one_line_naming_the_flag(tmp_path):
+    """The server refuses to start, naming --tls-cert and the path, with no traceback."""
+    missing = tmp_path / "nope.pem"
+    r = subprocess.run(
+        [sys.executable, "-m", "w2vla_server.cli", "--no-http", "--grpc-port", "0", "--no-warmup",
+         "--tls-cert", str(missing), "--tls-key", str(missing)],  # fmt: skip
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert r.returncode != 0
+    assert "--tls-cert" in r.stderr and str(missing) in r.stderr
+    assert "Traceback" not in r.stderr

@@ -18,6 +18,13 @@ Flow matching (tau = 1 is data, tau = 0 is noise)::
     loss = mean((v_hat(X_tau, k) - v)^2)                               (over valid entries if action_mask is given)
     sampling: a_0 = eps; a <- a + (1/N) * v_hat(a, int(i / N * buckets)) for i = 0..N-1
 
+Compiling: :meth:`FlowMatchingActionHead.compile_sampler` puts the whole N-step Euler loop (N DiT passes) under one
+``torch.compile``; with ``mode="reduce-overhead"`` or ``"max-autotune"`` on CUDA inductor replays it as CUDA graphs
+(one graph launch per chunk instead of hundreds of kernel launches). ``sample`` then calls the compiled loop except
+where gradients are wanted (RTC's VJP guidance stays eager); :meth:`~FlowMatchingActionHead.eager_sampling` switches it
+off for a block (to compare). The integration state stays float32 whatever the head's weights are (each velocity is
+computed in the weights' dtype, or under the caller's autocast, and added in float32).
+
 Random numbers: every draw (tau, eps, sampler noise) can come from a caller-supplied ``torch.Generator``.
 ``torch.distributions.Beta`` and ``torch._standard_gamma`` take no generator, so :func:`sample_beta` draws from
 uniforms/normals of the generator: the exact inverse CDF when ``beta == 1`` (``u = U**(1/alpha)``, the default
@@ -31,7 +38,10 @@ Sub-module names mirror starVLA (``action_encoder.layer1..3``, ``state_encoder.l
 
 from __future__ import annotations
 
+import contextlib
 import math
+from collections.abc import Iterator
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -39,6 +49,10 @@ from torch import nn
 
 from w2vla_core.action_head.dit import CrossAttentionDiT
 from w2vla_core.config import ActionHeadConfig
+
+# torch.compile modes; the last two record CUDA graphs (inductor on CUDA only).
+COMPILE_MODES = ("default", "max-autotune-no-cudagraphs", "reduce-overhead", "max-autotune")
+CUDA_GRAPH_MODES = ("reduce-overhead", "max-autotune")
 
 
 def _draw_device(generator: torch.Generator | None, device: torch.device | str | None) -> torch.device:
@@ -157,6 +171,11 @@ class FlowMatchingActionHead(nn.Module):
         nn.init.normal_(self.position_embedding.weight, mean=0.0, std=0.02)
         self.model = CrossAttentionDiT(cfg, context_dim)
         self.action_decoder = MLP(cfg.output_dim, cfg.hidden_size, cfg.action_dim)
+        # The compiled Euler loop (compile_sampler) and how it was made; None = eager.
+        self._sampler: Any = None
+        self._sampler_cudagraphs = False
+        self._sampler_off = 0
+        self.compile_info: dict[str, Any] | None = None
 
     # ------------------------------------------------------------------ time
 
@@ -345,26 +364,81 @@ class FlowMatchingActionHead(nn.Module):
         """Euler integration of the learned velocity from tau = 0 (noise) to tau = 1 (data). Returns (B, H, A).
 
         ``a_0 = noise`` (B, H, A) or N(0, I) from ``generator``; ``a <- a + (1/N) v(a, int(i/N * buckets))`` for
-        ``i = 0..N-1``, ``N = num_steps`` (default ``cfg.num_inference_steps``). Runs under ``torch.no_grad``
-        unless ``enable_grad=True``. Dropout follows the module's train/eval mode (call ``eval()`` first).
+        ``i = 0..N-1``, ``N = num_steps`` (default ``cfg.num_inference_steps``), accumulated in float32 (the result is
+        float32). Runs under ``torch.no_grad`` unless ``enable_grad=True``; the compiled loop (`compile_sampler`)
+        without. Dropout follows the module's train/eval mode (call ``eval()`` first).
         """
         b = self._check_context(context, context_mask)
         n = self.cfg.num_inference_steps if num_steps is None else num_steps
         if not isinstance(n, int) or isinstance(n, bool) or n < 1:
             raise ValueError(f"num_steps: expected an int >= 1, got {num_steps!r}")
         h, a_dim = self.cfg.action_horizon, self.cfg.action_dim
-        dtype = self._dtype
         device = context.device
         if noise is not None:
             self._check_chunk("noise", noise, b)
-            a = noise.to(device=device, dtype=dtype)
+            a = noise.to(device=device, dtype=torch.float32)
         else:
             gdev = _draw_device(generator, device)
-            a = torch.randn((b, h, a_dim), generator=generator, device=gdev, dtype=torch.float32).to(device, dtype)
-        nb = self.cfg.num_timestep_buckets
-        dt = 1.0 / n
+            a = torch.randn((b, h, a_dim), generator=generator, device=gdev, dtype=torch.float32).to(device)
+        # a is float32 whatever the weights' dtype: the integration state keeps float32 precision
+        if self._sampler is not None and not enable_grad and not self._sampler_off:
+            if self._sampler_cudagraphs:
+                torch.compiler.cudagraph_mark_step_begin()  # a new graph generation: the last output was consumed
+                return self._sampler(a, context, context_mask, state, n).clone()  # graph outputs are reused
+            return self._sampler(a, context, context_mask, state, n)
         with torch.set_grad_enabled(enable_grad):
-            for i in range(n):
-                k = int(i / n * nb)
-                a = a + dt * self.velocity(a, k, context, context_mask, state)  # (B, H, A)
+            return self._euler(a, context, context_mask, state, n)
+
+    def _euler(
+        self,
+        a: torch.Tensor,
+        context: torch.Tensor,
+        context_mask: torch.Tensor | None,
+        state: torch.Tensor | None,
+        num_steps: int,
+    ) -> torch.Tensor:
+        """The Euler loop of `sample` from ``a`` (B, H, A) float32: what `compile_sampler` compiles."""
+        nb = self.cfg.num_timestep_buckets
+        dt = 1.0 / num_steps
+        for i in range(num_steps):
+            k = int(i / num_steps * nb)
+            a = a + dt * self.velocity(a, k, context, context_mask, state).float()  # (B, H, A)
         return a
+
+    # ------------------------------------------------------------- compiling
+
+    def compile_sampler(self, mode: str = "default", *, backend: str = "inductor", dynamic: bool | None = None) -> None:
+        """``torch.compile`` the Euler loop `sample` runs (all N steps in one graph; nothing compiles until the first
+        call, and each new batch size / step count / dtype may compile again).
+
+        ``mode``: one of :data:`COMPILE_MODES` (inductor's); ``"reduce-overhead"`` and ``"max-autotune"`` record CUDA
+        graphs and need the head on a CUDA device. ``backend``: torch.compile's (``"inductor"``; ``"aot_eager"`` or
+        ``"eager"`` trace without generating code, for tests); ``mode`` is passed to inductor only. ``dynamic``:
+        torch.compile's (None: static first, dynamic batch after the first recompilation).
+        """
+        if mode not in COMPILE_MODES:
+            raise ValueError(f"compile mode: expected one of {COMPILE_MODES}, got {mode!r}")
+        cudagraphs = backend == "inductor" and mode in CUDA_GRAPH_MODES
+        dev = self.future_tokens.weight.device
+        if cudagraphs and dev.type != "cuda":
+            raise ValueError(f"compile mode: {mode!r} records CUDA graphs and needs a CUDA device, got {dev}")
+        kwargs: dict[str, Any] = {"backend": backend, "dynamic": dynamic}
+        if backend == "inductor" and mode != "default":
+            kwargs["mode"] = mode
+        self._sampler = torch.compile(self._euler, **kwargs)
+        self._sampler_cudagraphs = cudagraphs
+        self.compile_info = {"mode": mode, "backend": backend, "cuda_graphs": cudagraphs}
+
+    @property
+    def compiled(self) -> bool:
+        """True when `sample` runs the compiled loop (`compile_sampler`)."""
+        return self._sampler is not None
+
+    @contextlib.contextmanager
+    def eager_sampling(self) -> Iterator[None]:
+        """Inside the block `sample` runs the eager loop even when compiled (for comparisons)."""
+        self._sampler_off += 1
+        try:
+            yield
+        finally:
+            self._sampler_off -= 1

@@ -64,7 +64,8 @@ class SpecialIds:
     def from_tokenizer(cls, tok: PreTrainedTokenizerFast, num_latent_tokens: int) -> SpecialIds:
         def tid(text: str) -> int:
             i = tok.convert_tokens_to_ids(text)
-            if i is None or i == tok.unk_token_id:
+            # (transformers' Qwen2Tokenizer defaults unk_token to <|endoftext|>, which is also Qwen's pad token)
+            if i is None or (i == tok.unk_token_id and text != tok.unk_token):
                 raise ValueError(f"tokenizer: expected special token {text!r} in the vocabulary, it is missing")
             return int(i)
 

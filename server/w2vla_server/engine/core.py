@@ -20,15 +20,19 @@ Implements `w2vla_server.engine.api.EngineAPI` (transports are typed against tha
              -> admission (bounded queue: RESOURCE_EXHAUSTED when full)
              -> SessionStore.advance (step order, push the wrist frames, the padded clips; RTC reference)
              -> queue -> worker thread: collate a batch (<= max_batch, waits <= max_wait_ms for batch-mates)
-             -> staged inference: VLM -> wrist encoder -> predictor + adapter -> action head (RTC-guided or plain),
-                each stage timed, with torch.cuda.synchronize on CUDA
-             -> unnormalize with the checkpoint's action Normalizer -> ActionChunk (future resolved)
+             -> `W2VLA.predict_chunk` (the model's one inference path): VLM -> wrist encoder -> predictor + adapter
+                -> action head (RTC-guided or plain), each stage timed through its `mark` hook, with
+                torch.cuda.synchronize on CUDA; under torch.autocast when `ServerConfig.dtype` is not float32
+             -> unnormalize with the checkpoint's action Normalizer -> ActionChunk (float32, future resolved)
 
-`infer_staged` calls the model's modules in the order `W2VLA.encode` + `predict_chunk` do and gives exactly
-`predict_chunk`'s result for the same noise (tests/server/test_engine.py checks it). Inference never runs on the caller's
-thread or an event loop: `act` blocks on a `concurrent.futures.Future`, `act_async` awaits it (the worker's
-completion crosses threads with one `loop.call_soon_threadsafe`). `close()` drains: new requests
-get UNAVAILABLE, queued and running ones finish (up to `drain_timeout_s`), then the worker stops. Unexpected
+`infer_staged` is `predict_chunk` with the timing hook, the serving dtype and the RTC guides (equal results for the
+same noise: tests/server/test_engine.py). Dtype and compiling (`ServerConfig.dtype`, `.compile`): the engine casts
+every weight to the serving dtype and, with `compile`, has the action head compile its Euler loop
+(`FlowMatchingActionHead.compile_sampler`, CUDA graphs on CUDA), which the warm-up then compiles.
+
+Inference never runs on the caller's thread or an event loop: `act` blocks on a `concurrent.futures.Future`,
+`act_async` awaits it (the worker's completion crosses threads with one `loop.call_soon_threadsafe`). `close()`
+drains: new requests get UNAVAILABLE, queued and running ones finish (up to `drain_timeout_s`), then the worker stops. Unexpected
 exceptions are logged with their traceback under the request id; callers only ever see the typed
 `w2vla_client.errors` classes.
 
@@ -71,6 +75,7 @@ from w2vla_server.config import ServerConfig
 from w2vla_server.engine import rtc as rtc_lib
 from w2vla_server.engine.api import new_request_id
 from w2vla_server.engine.preprocess import Prepared, Preprocessor
+from w2vla_server.engine.rtc import Guide
 from w2vla_server.engine.sessions import SessionStore
 
 logger = logging.getLogger(__name__)
@@ -139,14 +144,6 @@ class _ChunkFuture(concurrent.futures.Future):
 
 
 @dataclass
-class _Guide:
-    mode: str  # "vjp" | "jacobian_free"
-    weights: torch.Tensor  # (H,)
-    target: torch.Tensor  # (H, A) normalized
-    beta: float
-
-
-@dataclass
 class _Request:
     request_id: str
     session_id: str
@@ -154,7 +151,7 @@ class _Request:
     prepared: Prepared
     clips: Mapping[str, np.ndarray]
     generation: int | None  # None: stateless (nothing is stored back)
-    guide: _Guide | None
+    guide: Guide | None
     noise: torch.Tensor | None  # (H, A) or None (drawn by the worker)
     future: _ChunkFuture
     t_receipt: float
@@ -266,9 +263,15 @@ class Engine:
         if normalizers is not None:
             norms = dict(normalizers)
         self.device = self._device(cfg.device)
-        # The engine owns the model: eval mode, no parameter grads (RTC's VJP differentiates w.r.t. actions only).
-        self.model = model.to(self.device).eval().requires_grad_(False)
+        self.dtype: torch.dtype = getattr(torch, cfg.dtype)
+        # The engine owns the model: eval mode, no parameter grads (RTC's VJP differentiates w.r.t. actions only),
+        # every weight in the serving dtype (a no-op for a model loaded in it).
+        self.model = model.to(device=self.device, dtype=self.dtype).eval().requires_grad_(False)
         mc = self.model.cfg
+        self.compile_mode: str | None = None
+        if cfg.compile:
+            self.compile_mode = cfg.compile_mode_in_force
+            self.model.action_head.compile_sampler(self.compile_mode, backend=cfg.compile_backend)
         ah = mc.action_head
         self.horizon, self.action_dim = ah.action_horizon, ah.action_dim
         self.action_norm = norms.get("action")
@@ -427,6 +430,19 @@ class Engine:
         return self._state
 
     @property
+    def compiled(self) -> bool:
+        """True when the action head runs its compiled Euler loop (`ServerConfig.compile`)."""
+        return bool(self.model.action_head.compiled)
+
+    @property
+    def precision(self) -> str:
+        """ "<dtype>, eager" or "<dtype>, compiled (<mode>, <backend>)": what the startup log and /metrics say."""
+        name = str(self.dtype).replace("torch.", "")
+        if not self.compiled:
+            return f"{name}, eager"
+        return f"{name}, compiled ({self.compile_mode}, {self.cfg.compile_backend})"
+
+    @property
     def live_sessions(self) -> int:
         return len(self.sessions)
 
@@ -535,6 +551,10 @@ class Engine:
                 "# HELP w2vla_requests_cancelled_total Requests whose caller went away before they ran.",
                 "# TYPE w2vla_requests_cancelled_total counter",
                 f"w2vla_requests_cancelled_total {m.cancelled}",
+                "# HELP w2vla_model_info The served model's dtype and whether its action head is compiled.",
+                "# TYPE w2vla_model_info gauge",
+                f'w2vla_model_info{{dtype="{str(self.dtype).replace("torch.", "")}",compiled="{str(self.compiled).lower()}"'
+                f',compile_mode="{self.compile_mode or ""}"}} 1',
                 "# HELP w2vla_errors_total Errors by code.",
                 "# TYPE w2vla_errors_total counter",
             ]
@@ -779,11 +799,11 @@ class Engine:
             recreated=recreated,
         )
 
-    def _guide(self, r: RTCRequest, prev: np.ndarray) -> _Guide:
+    def _guide(self, r: RTCRequest, prev: np.ndarray) -> Guide:
         w = rtc_lib.prefix_weights(self.horizon, r.delay_steps, r.executed_steps, self.cfg.rtc_schedule)
         y = rtc_lib.shift_chunk(prev, r.executed_steps)
         beta = r.max_guidance if r.max_guidance > 0 else self.cfg.rtc_max_guidance
-        return _Guide(mode=r.mode, weights=w, target=y, beta=float(beta))
+        return Guide(mode=r.mode, weights=w, target=y, beta=float(beta))
 
     # ------------------------------------------------------------------------------------------- worker
     def _run(self) -> None:
@@ -802,9 +822,10 @@ class Engine:
         self._set_state(READY)
         self._ready_event.set()
         logger.info(
-            "engine ready on %s (model %s, %d Euler steps, max batch %d, max wait %.1f ms%s)",
+            "engine ready on %s (model %s, %s, %d Euler steps, max batch %d, max wait %.1f ms%s)",
             self.device,
             self._metadata.model_id,
+            self.precision,
             self.num_steps,
             self.cfg.max_batch,
             self.cfg.max_wait_ms,
@@ -834,7 +855,7 @@ class Engine:
             rtc=None,
         )
         clips = {v: np.zeros((mc.history_len, ws, ws, 3), np.uint8) for v in mc.wrist_views}
-        guide = _Guide(
+        guide = Guide(
             "vjp",
             rtc_lib.prefix_weights(self.horizon, 1, 1, self.cfg.rtc_schedule),
             torch.zeros(self.horizon, self.action_dim),
@@ -952,67 +973,33 @@ class Engine:
         *,
         noise: torch.Tensor | None = None,
         generator: torch.Generator | None = None,
-        guides: Sequence[_Guide | None] | None = None,
+        guides: Sequence[Guide | None] | None = None,
         num_steps: int | None = None,
     ) -> tuple[torch.Tensor, StageTimes]:
-        """Normalized chunks (B, H, A) through the model's modules one stage at a time, with the time of each.
+        """Normalized chunks (B, H, A) float32 from `W2VLA.predict_chunk`, with the time of each stage.
 
-        Same computation as `W2VLA.predict_chunk(batch, num_steps=, noise=, generator=)` (equal results for the
-        same noise); `guides[i]` (RTC) switches sample i to guided sampling over the same encoded context.
+        `predict_chunk(batch, num_steps=, noise=, generator=, guides=)` under the serving dtype's autocast, timed
+        through its `mark` hook (device-synchronized); `guides[i]` (RTC) switches sample i to guided sampling over
+        the same encoded context.
         """
-        m = self.model
-        mc = m.cfg
-        batch.validate(mc)
-        steps = num_steps or self.num_steps
-        sync = self._sync
-        dev = m.device
         times = StageTimes(batch_size=batch.size)
+        sync = self._sync
         marks = [time.perf_counter()]
 
         def mark(_stage: str) -> None:
             sync()
             marks.append(time.perf_counter())
 
-        # The model's own forward up to C_t (VLM, wrist encoder, predictor + adapter), timed after each stage.
-        enc = m.encode(batch, with_cot=False, mark=mark)
-        context, mask, b = enc.context, enc.context_mask, batch.size
-        t0, t1, t2, t3 = marks
-        state = None if batch.state is None else batch.state.to(dev)
-        head = m.action_head
-        if noise is not None:
-            noise = noise.to(dev)
-        if guides is None or all(g is None for g in guides):
-            out = head.sample(context, mask, state=state, num_steps=steps, noise=noise, generator=generator)
-        else:
-            if noise is None:
-                noise = torch.randn((b, self.horizon, self.action_dim), generator=generator).to(dev)
-            out = torch.empty((b, self.horizon, self.action_dim), dtype=torch.float32, device=dev)
-            groups: dict[str, list[int]] = {}
-            for i, g in enumerate(guides):
-                groups.setdefault("plain" if g is None else g.mode, []).append(i)
-            for mode, idx in groups.items():
-                ix = torch.tensor(idx, device=dev)
-                st = None if state is None else state[ix]
-                if mode == "plain":
-                    out[ix] = head.sample(context[ix], mask[ix], state=st, num_steps=steps, noise=noise[ix]).float()
-                else:
-                    sel = [guides[i] for i in idx]
-                    w = torch.stack([g.weights for g in sel])  # (b', H)
-                    y = torch.stack([g.target for g in sel])  # (b', H, A)
-                    out[ix] = rtc_lib.guided_sample(
-                        head,
-                        context[ix],
-                        mask[ix],
-                        st,
-                        noise[ix],
-                        w,
-                        y,
-                        [g.beta for g in sel],
-                        num_steps=steps,
-                        mode=mode,
-                    )
-        sync()
-        t4 = time.perf_counter()
+        out = self.model.predict_chunk(
+            batch,
+            num_steps=num_steps or self.num_steps,
+            noise=noise,
+            generator=generator,
+            guides=guides,
+            autocast=self.dtype,
+            mark=mark,
+        )
+        t0, t1, t2, t3, t4 = marks
         times.vlm_ms = (t1 - t0) * 1000.0
         times.wrist_encoder_ms = (t2 - t1) * 1000.0
         times.predictor_adapter_ms = (t3 - t2) * 1000.0
@@ -1026,7 +1013,7 @@ def describe(engine: Engine) -> str:
     return (
         f"model {md.model_id}: views {list(md.main_views)} + wrist {list(md.wrist_views)}, action "
         f"({md.action_horizon}, {md.action_dim}), history {md.history_len}x{md.history_stride}, "
-        f"{md.control_hz:g} Hz, state {md.state_dim}"
+        f"{md.control_hz:g} Hz, state {md.state_dim}, {engine.precision}"
     )
 
 

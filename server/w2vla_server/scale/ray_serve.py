@@ -694,21 +694,11 @@ class W2VLAIngress:
         self.engine = ClusterEngine(policy, md, cfg, retries)
         self.grpc = None
         if grpc_port is not None:
+            from w2vla_server.launch import transport_kwargs
             from w2vla_server.transports.grpc_service import serve_grpc
 
-            self.grpc = serve_grpc(
-                self.engine,
-                cfg.host,
-                grpc_port,
-                cfg.token,
-                max_message_bytes=cfg.max_message_bytes,
-                max_workers=cfg.grpc_max_workers,
-                max_control_calls=cfg.grpc_max_control_calls,
-                max_calls_per_peer=cfg.grpc_max_calls_per_peer,
-                max_streams_per_peer=cfg.grpc_max_streams_per_peer,
-                message_timeout_s=cfg.grpc_message_timeout_s,
-                idle_timeout_s=cfg.grpc_idle_timeout_s,
-            )
+            # the same limits, deadlines and TLS as a single server's gRPC port
+            self.grpc = serve_grpc(self.engine, **{**transport_kwargs("grpc", cfg), "port": grpc_port})
             log.info("ingress gRPC listening on %s", self.grpc.address)
 
     def __serve_build_asgi_app__(self) -> Any:
