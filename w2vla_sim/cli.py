@@ -9,6 +9,8 @@
     {"episodes": 50, "successes": 50, "attempts": 50, "success_rate": 1.0, "frames": 2900, "seconds": 48.1, ...}
 
 It exits 1 if fewer than ``--episodes`` successful episodes could be recorded within ``--max-attempts``.
+
+``eval_main`` is the ``w2vla-eval`` entry point: `w2vla_sim.eval`, or `w2vla_sim.libero_eval` with ``--suite``.
 """
 
 from __future__ import annotations
@@ -85,6 +87,19 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(summary))
         return 0 if summary["episodes"] >= args.episodes else 1
     raise AssertionError(args.command)  # pragma: no cover - argparse enforces the choices
+
+
+def eval_main(argv: list[str] | None = None) -> int:
+    """``w2vla-eval``: Meta-World / gym-aloha closed-loop evaluation (`w2vla_sim.eval`), or LIBERO's official
+    protocol (`w2vla_sim.libero_eval`) when ``--suite`` is given."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if any(a == "--suite" or a.startswith("--suite=") for a in argv):
+        from w2vla_sim.libero_eval import main as libero_main
+
+        return libero_main(argv)
+    from w2vla_sim.eval import main as eval_main_
+
+    return eval_main_(argv)
 
 
 if __name__ == "__main__":

@@ -10,6 +10,10 @@ Names:
   ``main_camera``, ``wrist_camera``, ``max_episode_steps``, ``render``, ``prompt``.
 - ``aloha/transfer-cube`` and ``aloha/insertion``: :class:`w2vla_sim.aloha_env.AlohaEnv`; keyword arguments
   ``size``, ``height``, ``width``, ``max_episode_steps``, ``render``, ``prompt``.
+- ``libero/<suite>/<task>`` (the ``[libero]`` extra) for the suites ``libero_spatial``, ``libero_object``,
+  ``libero_goal`` and ``libero_10``, ``<task>`` a task index 0-9 or the task's BDDL name:
+  :class:`w2vla_sim.libero_env.LiberoEnv`; keyword arguments ``size``, ``render_size``, ``render``,
+  ``gripper``, ``max_episode_steps``, ``settle_steps``, ``hard_reset``, ``prompt``.
 
 Unknown names raise ``ValueError`` listing the families and the closest names ("did you mean ...").
 Nothing heavy is imported until an env is made.
@@ -24,6 +28,8 @@ from w2vla_sim.base import SimEnv
 
 DEFAULT_ENV = "metaworld/pick-place-v3"
 ALOHA_NAMES = ("aloha/transfer-cube", "aloha/insertion")
+LIBERO_SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10")  # 10 tasks each
+LIBERO_NAMES = tuple(f"libero/{s}/{i}" for s in LIBERO_SUITES for i in range(10))
 # Used when metaworld is not installed (for listing and hints only).
 _MW_FALLBACK = (
     "reach-v3",
@@ -50,7 +56,7 @@ def _metaworld_tasks() -> list[str]:
 
 def list_envs() -> list[str]:
     """Every registered name (Meta-World first)."""
-    return [f"metaworld/{t}" for t in _metaworld_tasks()] + list(ALOHA_NAMES)
+    return [f"metaworld/{t}" for t in _metaworld_tasks()] + list(ALOHA_NAMES) + list(LIBERO_NAMES)
 
 
 def _unknown(name: str) -> ValueError:
@@ -60,7 +66,8 @@ def _unknown(name: str) -> ValueError:
         close += difflib.get_close_matches(f"aloha/{name}", list(ALOHA_NAMES), n=1, cutoff=0.5)
     hint = f"; did you mean {' or '.join(repr(c) for c in close)}?" if close else ""
     return ValueError(
-        f"env: unknown name {name!r} (expected 'metaworld/<task>-v3', {', '.join(repr(a) for a in ALOHA_NAMES)}){hint}"
+        f"env: unknown name {name!r} (expected 'metaworld/<task>-v3', {', '.join(repr(a) for a in ALOHA_NAMES)}, "
+        f"'libero/<suite>/<task>'){hint}"
     )
 
 
@@ -77,4 +84,10 @@ def make_env(name: str = DEFAULT_ENV, **kwargs: Any) -> SimEnv:
         from w2vla_sim.aloha_env import AlohaEnv
 
         return AlohaEnv(task, **kwargs)
+    if family == "libero":
+        suite, _, ltask = task.partition("/")
+        if suite in LIBERO_SUITES and ltask:
+            from w2vla_sim.libero_env import LiberoEnv
+
+            return LiberoEnv(suite, ltask, **kwargs)
     raise _unknown(name)

@@ -575,6 +575,8 @@ def build_parser(prog: str = "w2vla-eval") -> argparse.ArgumentParser:
         prog=prog,
         description="Closed-loop evaluation of a W2-VLA server on fresh "
         "simulator layouts (see the module docstring for how latency maps onto sim time).",
+        epilog="LIBERO's official protocol: w2vla-eval --suite SUITE --out DIR [--tasks ...] [--trials N] [--resume] "
+        "(w2vla-eval --suite libero_spatial --help; the [libero] extra).",
     )
     p.add_argument("--server", default="127.0.0.1:50051", help="HOST:PORT (or a grpc:// / http:// URL)")
     p.add_argument("--transport", choices=("grpc", "http", "zenoh"), default=None, help="default: from --server")

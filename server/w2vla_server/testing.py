@@ -26,6 +26,8 @@ API:
   `.http_url`, `.openpi_url`, `.starvla_url`, `.zenoh_endpoint`, `.zenoh_prefix`, `.grpc_channel(timeout_s=10)`
   (a ready channel with the client options of grpc_service.client_options).
 * `tiny_model(seed=0)`, `tiny_normalizers(cfg)`, `tiny_checkpoint(path, seed=0) -> Path`.
+* `tiny_libero_run(path, seed=0) -> (ckpt, pt)`: a tiny checkpoint shaped like LIBERO (7-D actions, 8-D state,
+  20 Hz) and, beside it, the official run-directory files its clients read (`RUN/checkpoints/<x>.pt`).
 * `make_observation(metadata, session_id="", step=0, *, seed=None, size=None, instruction=..., rtc=None,
   stateless=False)` -> a valid random Observation (frames at the model's sizes unless `size=` is given).
 * `reference_chunk(engine, observations)` -> the chunk the server must return for the last observation of a
@@ -307,3 +309,30 @@ __all__ = [
     "tiny_model",
     "tiny_normalizers",
 ]
+
+
+def tiny_libero_run(path: str | Path, seed: int = 0) -> tuple[Path, Path]:
+    """A tiny checkpoint shaped like LIBERO (7-D actions, 8-D state, 20 Hz, random weights from `seed`) in
+    `path/ckpt`, and the official run-directory files the official clients read (config.yaml,
+    dataset_statistics.json under `path/run`); returns (checkpoint dir, the run's checkpoints/<x>.pt path)."""
+    import dataclasses
+
+    import torch
+
+    from w2vla_core.checkpoint import save_checkpoint
+    from w2vla_core.config import get_config
+    from w2vla_core.model import W2VLA
+    from w2vla_core.official.convert import write_client_files
+
+    root = Path(path)
+    ah = dataclasses.replace(get_config("tiny").action_head, action_dim=7, state_dim=8)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        model = W2VLA.from_preset("tiny", action_head=ah, control_hz=20.0).eval()
+    ckpt = save_checkpoint(
+        model,
+        root / "ckpt",
+        normalizers=tiny_normalizers(model.cfg),
+        extra={"dataset": "/data/libero_spatial_no_noops/", "source": "w2vla_server.testing.tiny_libero_run"},
+    )
+    return ckpt, write_client_files(ckpt, root / "run")
