@@ -27,8 +27,21 @@ of recent delays: a spike is honoured at once and forgotten over a few requests 
 running max that never forgets).
 
 Interpolation is linear per dimension, except `step_dims` (grippers): those hold each action for its whole step
-and switch to the new chunk at once, never ramp. When the current chunk has run out and no newer one has come
-(starvation), the last action is held, or `safe_action` is sent, and it is counted.
+and switch to the new chunk at once, never ramp. A switch that comes while an earlier one is still blending fades
+from what was being sent (the blend), not from the older chunk alone.
+
+The hold policy: when the current chunk has run out and no newer one has come (starvation: a slow reply, a
+server restart, a network stall), every tick sends the last action sent, unchanged (or `safe_action`, if
+given), and is counted (`starved_ticks`). Control resumes with the first chunk that still has actions ahead: it
+fades from the held action to the new chunk over `resume_steps` policy steps (in every blend mode; RTC cannot
+guide a chunk onto a held pose), so the robot never jumps. A chunk that arrives with all its actions already past
+is not played (counted in `stale_chunks`); the hold goes on until a fresh one comes.
+
+Faults: requests that fail are retried with backoff (`retry_backoff_s`), each retry with a fresh observation.
+A policy whose `act` takes `reconnect_timeout_s` (`W2VLAClient`) is asked to retry an unreachable server only as
+long as its reply could still be played (`request_retry_s`; default one chunk's length less the delay estimate),
+so a request does not carry an observation too old for its chunk to be of use. The first failure, a still-failing line every
+`FAILURE_LOG_INTERVAL_S`, and the recovery are logged (warnings, on the request thread).
 
 Time comes from an injected clock (`clock=`): an object with `now()` and `sleep_until(t, stop)`. The default,
 `WallClock`, is `time.monotonic`. `SimClock` is a simulated clock for simulators slower (or faster) than real
@@ -190,6 +203,35 @@ class TimedChunk:
             return last
         out: np.ndarray = self.actions[i] + (x - i) * self._dz[i]
         return out
+
+
+def _blended(
+    new: Callable[[float], np.ndarray],
+    old: Callable[[float], np.ndarray],
+    t0: float,
+    cf_s: float,
+    lin_f: np.ndarray,
+) -> Callable[[float], np.ndarray]:
+    """What `action_at` sends during a blend window: `new` faded in over `old` from t0 for cf_s (linear dims)."""
+
+    def value(t: float) -> np.ndarray:
+        out = new(t)
+        if t < t0 + cf_s:
+            w = (t - t0) / cf_s
+            out = out + (1.0 - w) * (old(t) - out) * lin_f
+        return out
+
+    return value
+
+
+def _takes(fn: Callable[..., Any], name: str) -> bool:
+    """Whether `fn` has a parameter called `name`."""
+    import inspect
+
+    try:
+        return name in inspect.signature(fn).parameters
+    except (TypeError, ValueError):
+        return False
 
 
 def _step_mask(action_dim: int, interpolation: Union[str, Sequence[str]], step_dims: Sequence[int]) -> np.ndarray:
@@ -412,6 +454,8 @@ def _as_clock(clock: Union[Clock, Callable[[], float]], sleep: Callable[[float],
 class RealtimeController:
     """Plays a policy's chunks at the control rate without ever blocking the control loop on the network.
 
+    See the module docstring for the hold policy and the fault behaviour.
+
     Args:
         policy: anything with `act(obs) -> ActionChunk` and `metadata` (`W2VLAClient`, or an in-process policy).
         control_hz: rate of the push loop (`send_action` calls per second). The pull API accepts any rate.
@@ -435,10 +479,18 @@ class RealtimeController:
         rtc_mode / rtc_max_guidance: passed through in `RTCRequest`.
         spin_s: the push loop busy-waits the last `spin_s` seconds before each tick (less jitter, more CPU).
         retry_backoff_s: (first, max) wait after a failed request before the next one.
+        request_retry_s: how long one request may retry an unreachable server inside the policy (passed as
+            `act(obs, reconnect_timeout_s=...)` to a policy whose `act` takes it, as `W2VLAClient.act` does);
+            default: as long as the reply could still arrive with actions ahead, one chunk's length
+            ((H - 1) / policy_hz) less the delay estimate. After that the controller retries with a new observation.
+        resume_steps: after a hold, the fade from the held action to the new chunk, in policy steps (default 2;
+            0: switch at once). The longer of this and `crossfade_steps` is used.
         clock: where time comes from: a `Clock` (an object with `now()` and `sleep_until(t, stop)`: `WallClock`
             (default), `SimClock` for lockstep simulation) or, as before, a function returning monotonic seconds
             (then `sleep` is the push loop's sleep). `action_at(t)` takes times from this clock.
     """
+
+    FAILURE_LOG_INTERVAL_S = 5.0  # while requests keep failing: one warning per interval
 
     def __init__(
         self,
@@ -462,7 +514,9 @@ class RealtimeController:
         rtc_mode: str = "vjp",
         rtc_max_guidance: float = 0.0,
         spin_s: float = 0.0,
-        retry_backoff_s: Tuple[float, float] = (0.02, 1.0),
+        retry_backoff_s: Tuple[float, float] = (0.02, 0.25),
+        request_retry_s: Optional[float] = None,
+        resume_steps: float = 2.0,
         stats_window: int = 10000,
         clock: Union[Clock, Callable[[], float], None] = None,
         sleep: Callable[[float], Any] = time.sleep,
@@ -501,6 +555,14 @@ class RealtimeController:
         self.rtc_max_guidance = float(rtc_max_guidance)
         self.spin_s = float(spin_s)
         self.retry_backoff_s = (float(retry_backoff_s[0]), float(retry_backoff_s[1]))
+        if not resume_steps >= 0:
+            raise ValueError(f"resume_steps: expected >= 0, got {resume_steps}")
+        self.resume_steps = float(resume_steps)
+        if request_retry_s is not None and not request_retry_s >= 0:
+            raise ValueError(f"request_retry_s: expected >= 0, got {request_retry_s}")
+        self.request_retry_s = None if request_retry_s is None else float(request_retry_s)
+        self._pass_retry = _takes(policy.act, "reconnect_timeout_s")
+        self._act_with_retry: Callable[..., ActionChunk] = policy.act  # called so only when _pass_retry
         self._clock = _as_clock(time.monotonic if clock is None else clock, sleep)
         self.clock: Callable[[], float] = self._clock.now
         self.sleep = getattr(self._clock, "sleep", None) or sleep
@@ -527,6 +589,7 @@ class RealtimeController:
         self._cur: Optional[TimedChunk] = None
         self._prev_value: Optional[Callable[[float], np.ndarray]] = None
         self._switch_t = -math.inf
+        self._switch_cf_s = 0.0  # length of the open blend window
         self._last_out: Optional[np.ndarray] = None
         self._starved = False
         self._in_switch = False
@@ -678,7 +741,7 @@ class RealtimeController:
         self._starved = False
         out = cur.value(t)
         if self._in_switch:
-            cf_s = self.crossfade_steps / self.policy_hz
+            cf_s = self._switch_cf_s
             if t < self._switch_t + cf_s and self._prev_value is not None:
                 w = (t - self._switch_t) / cf_s
                 old = self._prev_value(t)
@@ -734,13 +797,18 @@ class RealtimeController:
             return
         self._n["chunk_switches"] += 1
         old_value: Callable[[float], np.ndarray]
-        if self._starved or self._last_out is None:  # fade from what the robot was really sent
+        cf_s = self.crossfade_steps / self.policy_hz
+        if self._starved or self._last_out is None:  # held: fade from what the robot was really sent
             held = self._starved_action(new)
 
             def hold(_t: float, _h: np.ndarray = held) -> np.ndarray:
                 return _h
 
             old_value = hold
+            cf_s = max(self.crossfade_steps, self.resume_steps) / self.policy_hz
+        elif self._prev_value is not None and t < self._switch_t + self._switch_cf_s:
+            # a switch inside an open blend: fade from the blend being sent, not from the older chunk alone
+            old_value = _blended(old.value, self._prev_value, self._switch_t, self._switch_cf_s, self._lin_f)
         else:
             old_value = old.value
         if self._lin_any:
@@ -750,6 +818,7 @@ class RealtimeController:
                 self._max_gap = gap
         self._prev_value = old_value
         self._switch_t = t
+        self._switch_cf_s = cf_s
         self._in_switch = True
         self._cur_jump = 0.0
 
@@ -826,6 +895,9 @@ class RealtimeController:
 
     def _request_loop(self, stop: threading.Event) -> None:
         backoff = self.retry_backoff_s[0]
+        failures = 0  # consecutive failed requests
+        failing_since = 0.0
+        next_failure_log = 0.0
         while not stop.is_set():
             prev = self._latest
             d = 0
@@ -865,7 +937,10 @@ class RealtimeController:
                             ),
                         )
                 t_send = self.clock()
-                chunk = self.policy.act(obs)
+                budget = self._retry_budget() if self._pass_retry else None
+                chunk = (
+                    self.policy.act(obs) if budget is None else self._act_with_retry(obs, reconnect_timeout_s=budget)
+                )
                 t_recv = self.clock()
                 if stop.is_set():
                     return
@@ -876,28 +951,71 @@ class RealtimeController:
                 self._n["request_errors"] += 1
                 self._last_error = f"{type(e).__name__}: {e}"
                 self._rtc_ok = False
-                if isinstance(e, errors.W2VLAError):
-                    log.warning("request failed (%s); retrying in %.2f s", self._last_error, backoff)
+                now = time.monotonic()
+                if failures == 0:
+                    failing_since, next_failure_log = now, now + self.FAILURE_LOG_INTERVAL_S
+                    hold = "safe_action" if self.safe_action is not None else "the last action"
+                    if isinstance(e, errors.W2VLAError):
+                        log.warning(
+                            "request failed (%s); holding %s while retrying with backoff (%.2f s up to %.2f s)",
+                            self._last_error,
+                            hold,
+                            *self.retry_backoff_s,
+                        )
+                    else:
+                        log.exception("request failed; holding %s while retrying with backoff", hold)
+                elif now >= next_failure_log:
+                    next_failure_log = now + self.FAILURE_LOG_INTERVAL_S
+                    log.warning(
+                        "still failing: %d requests in %.1f s (%d ticks held so far); last error: %s",
+                        failures + 1,
+                        now - failing_since,
+                        self._n["starved_ticks"],
+                        self._last_error,
+                    )
                 else:
-                    log.exception("request failed; retrying in %.2f s", backoff)
+                    log.debug("request failed again (%s)", self._last_error)
+                failures += 1
                 if self._clock.sleep_until(self.clock() + backoff, stop):
                     return
                 backoff = min(backoff * 2.0, self.retry_backoff_s[1])
                 continue
             backoff = self.retry_backoff_s[0]
+            if failures:
+                log.warning(
+                    "requests succeed again after %d failure(s) in %.2f s; %s",
+                    failures,
+                    time.monotonic() - failing_since,
+                    "the chunk is stale, holding until a fresh one" if timed.exhausted(t_recv) else "resuming",
+                )
+                failures = 0
             latency = t_recv - t_send
             if self._n["chunks_received"] == 0:
                 self._first_latency = latency  # often a warm-up: kept out of the estimate and the percentiles
             else:
                 self._latencies.append(latency)
-                self.delays.add(t_recv - t_obs)
+                # A delay longer than a chunk (an outage the policy retried through) cannot be planned around: it
+                # counts as one chunk's length, so it does not hold the estimate far above the link for many requests.
+                self.delays.add(min(t_recv - t_obs, (timed.horizon - 1) / self.policy_hz))
             self._n["chunks_received"] += 1
             self._rtc_ok = True
             with self._lock:
                 self._latest = timed
-                self._pending = timed
+                if not timed.exhausted(t_recv) or self._cur is None:  # a stale chunk is not played: hold on
+                    self._pending = timed
             self._first_chunk.set()
             self._log_starvation()
+
+    def _retry_budget(self) -> Optional[float]:
+        """How long the next request may retry an unreachable server: `request_retry_s`, else as long as its reply
+        could still arrive with actions ahead (one chunk's length less the delay estimate); None: unknown."""
+        if self.request_retry_s is not None:
+            return self.request_retry_s
+        latest = self._latest
+        h = latest.horizon if latest is not None else int(self.metadata.action_horizon)
+        if h <= 1:
+            return None
+        return max(0.0, (h - 1) / self.policy_hz - self.delays.estimate())
 
     def _log_starvation(self) -> None:
         """Logging happens here, on the request thread: a log handler's I/O must never stall the control loop."""
@@ -944,7 +1062,11 @@ class RealtimeController:
         )
         if chunk.session_recreated:
             self._n["sessions_recreated"] += 1
-            log.warning("the server re-created the session (restart or eviction): its history starts over")
+            log.warning(
+                "chunk from a re-created session %s (server restart or eviction): its history started over at step %d",
+                chunk.session_id or "?",
+                chunk.start_step,
+            )
         if timed.exhausted(t_recv):
             self._n["stale_chunks"] += 1
         if timed.max_step_change > self._max_intra:
@@ -982,3 +1104,8 @@ class RealtimeController:
     @property
     def current_chunk(self) -> Optional[TimedChunk]:
         return self._cur
+
+    @property
+    def starved(self) -> bool:
+        """True while the current chunk has run out and no newer one has come: the hold policy's action is sent."""
+        return self._starved
