@@ -68,6 +68,11 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--model-id", default="", help="model id reported in Metadata")
     m.add_argument("--seed", type=int, help="derive each request's noise from (seed, session, step): reproducible")
     m.add_argument("--no-warmup", action="store_true", help="skip the warm-up forwards")
+    m.add_argument(
+        "--allow-random-init",
+        action="store_true",
+        help="serve a preset other than tiny with random weights when there is no --ckpt (refused otherwise)",
+    )
     add_precision_args(ap)
     t = ap.add_argument_group("transports (N = port, 0 = a free port)")
     t.add_argument("--host", default=d.host, help="bind address (default: 127.0.0.1, loopback only)")

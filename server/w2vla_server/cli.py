@@ -13,6 +13,7 @@ from w2vla_server.launch import (
     TransportError,
     dependency_error,
     load_model,
+    random_weights_refusal,
     start_transports,
     stop_transports,
 )
@@ -39,6 +40,13 @@ def main(argv: list[str] | None = None) -> int:
         if err:
             print(f"w2vla-serve: {err}", file=sys.stderr)
             return 2
+    try:
+        refusal = random_weights_refusal(args.ckpt, args.preset, args.allow_random_init)
+    except ValueError as e:  # an unknown preset
+        refusal = str(e)
+    if refusal:
+        print(f"w2vla-serve: {refusal}", file=sys.stderr)
+        return 2
     if not args.no_malloc_tuning:
         from w2vla_client.tuning import tune_malloc
 

@@ -276,6 +276,23 @@ def load_model(
     return model, f"random {preset} preset (seed {seed})"
 
 
+def random_weights_refusal(ckpt: str | None, preset: str, allow_random_init: bool) -> str | None:
+    """The one-line refusal for serving a paper-size preset with random weights (no --ckpt, no bundled checkpoint),
+    or None when the model has weights, is the tiny preset, or `allow_random_init` is set. Reads no weights."""
+    if ckpt or allow_random_init or bundled_checkpoint(preset) is not None:
+        return None
+    from w2vla_core.config import get_config
+    from w2vla_core.pretrained import needs_pretrained_paths
+
+    if not needs_pretrained_paths(get_config(preset)):  # ValueError naming the presets for an unknown one
+        return None
+    return (
+        f"--preset {preset} without --ckpt would serve random weights (a random Qwen3-VL with the byte-level "
+        "tokenizer and a random V-JEPA 2.1): expected --ckpt DIR (a w2vla checkpoint or an official W2-VLA run "
+        "directory), or --allow-random-init to serve random weights on purpose (plumbing, benchmarks)"
+    )
+
+
 def _place(model: Any, device: str | None, dtype: Any) -> None:
     if device is not None or dtype is not None:
         model.to(device=device, dtype=dtype)

@@ -306,3 +306,17 @@ def test_an_unreadable_tls_file_is_one_line_naming_the_flag(tmp_path):
     assert r.returncode != 0
     assert "--tls-cert" in r.stderr and str(missing) in r.stderr
     assert "Traceback" not in r.stderr
+
+
+def test_a_paper_size_preset_without_weights_is_refused_in_one_line(capsys):
+    """`w2vla-serve --preset w2vla-4b` with no --ckpt would serve a random 4.97B model: refused before anything is
+    built, naming --ckpt and --allow-random-init; the tiny preset and an explicit opt-in are not refused."""
+    rc = cli.main(["--preset", "w2vla-4b", "--no-http", "--grpc-port", "0"])
+    assert rc == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--ckpt" in err[0] and "--allow-random-init" in err[0] and "random weights" in err[0]
+    assert launch.random_weights_refusal(None, "w2vla-4b", allow_random_init=True) is None
+    assert launch.random_weights_refusal(None, "tiny", allow_random_init=False) is None
+    assert launch.random_weights_refusal("/some/ckpt", "w2vla-4b", allow_random_init=False) is None
+    rc = cli.main(["--preset", "nope", "--no-http", "--grpc-port", "0"])
+    assert rc == 2 and "nope" in capsys.readouterr().err
