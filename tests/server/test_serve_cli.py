@@ -296,9 +296,9 @@ def test_http_connection_caps_and_tls_flags_reach_the_transports(tmp_path):
 def test_an_unreadable_tls_file_is_one_line_naming_the_flag(tmp_path):
     """The server refuses to start, naming --tls-cert and the path, with no traceback."""
     missing = tmp_path / "nope.pem"
+    argv = [sys.executable, "-m", "w2vla_server.cli", "--no-http", "--grpc-port", "0", "--no-warmup"]
     r = subprocess.run(
-        [sys.executable, "-m", "w2vla_server.cli", "--no-http", "--grpc-port", "0", "--no-warmup",
-         "--tls-cert", str(missing), "--tls-key", str(missing)],  # fmt: skip
+        [*argv, "--tls-cert", str(missing), "--tls-key", str(missing)],
         capture_output=True,
         text=True,
         timeout=120,
