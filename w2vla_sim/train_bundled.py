@@ -5,18 +5,11 @@
         --steps 2500 --batch-size 16 --lr-scale 10 --warmup 150 --seed 0      # the bundled checkpoint (docs/demo.md)
     python -m w2vla_sim.train_bundled --install /tmp/mw50-run          # copy the servable files to assets/tiny/
 
-Everything after ``--`` is passed to ``w2vla-train`` unchanged (same parser, same trainer, same output folder).
-The only difference is the training dataset: every sample's views are shifted at random, DrQ style (pad by
-``--shift`` pixels with the border replicated, then crop back at a uniform random offset), independently per camera
-and per sample. A wrist camera's VLM frame and its V-JEPA history and future clips share one shift (scaled to
-their size), so the wrist target stays consistent with its input. What it is worth for a small vision policy on
-this task, measured on the project's 2-core CPU VM (a 1.6 M-parameter CNN behaviour-cloning policy, 64x64 corner and
-wrist views, 50 demonstrations, 4 min of training, 100 fresh layouts): 95 % with it, 82 % without (misses at the
-grasp).
-
-``w2vla-train`` has no augmentation option, so this wraps it: it swaps the trainer's dataset class for
-:class:`ShiftAugmentedDataset` (a subclass of ``W2VLADataset``) and runs ``w2vla_core.train.cli.main``. The
-checkpoint it writes is an ordinary one (the augmentation is training-only; ``extra.augmentation`` records it).
+Everything after ``--`` is passed to ``w2vla-train`` unchanged (same parser, same trainer, same output folder),
+plus ``--augment-shift-px`` from ``--shift``: `w2vla_core.data.augment.ShiftAugmentedDataset`, a random shift of
+every view (the bundled checkpoint's augmentation). The checkpoint it writes is an ordinary one (the augmentation
+is training-only; ``extra.augmentation`` records it). ``w2vla-train --recipe metaworld-pick-place`` runs a whole
+recipe in one command (w2vla_core.train.recipe).
 
 ``--install RUN`` copies only the servable files of a run (``config.json``, ``model.safetensors``, ``vlm/``,
 ``tokenizer/``, ``normalization.json``; never ``trainer_state/`` or ``checkpoints/``) into
@@ -30,64 +23,13 @@ import json
 import shutil
 import sys
 from pathlib import Path
-from typing import Any
 
-import torch
-import torch.nn.functional as F
+from w2vla_core.data.augment import ShiftAugmentedDataset, shift_images
 
-from w2vla_core.data.dataset import W2VLADataset
+__all__ = ["SERVABLE", "ShiftAugmentedDataset", "install", "main", "shift_images"]
 
 SERVABLE = ("config.json", "model.safetensors", "vlm", "tokenizer", "normalization.json")
 ASSETS = Path(__file__).resolve().parent / "assets"
-
-
-def shift_images(x: torch.Tensor, pad: int, dy: int, dx: int) -> torch.Tensor:
-    """(..., C, H, W) -> same shape: replicate-pad by ``pad`` and crop at offset (pad + dy, pad + dx)."""
-    if pad <= 0:
-        return x
-    shape = x.shape
-    flat = x.reshape(-1, *shape[-3:])  # (N, C, H, W)
-    padded = F.pad(flat, (pad, pad, pad, pad), mode="replicate")
-    h, w = shape[-2:]
-    oy, ox = pad + dy, pad + dx
-    return padded[:, :, oy : oy + h, ox : ox + w].reshape(shape).contiguous()
-
-
-class ShiftAugmentedDataset(W2VLADataset):
-    """``W2VLADataset`` whose samples get a random shift of up to ``SHIFT`` px (at the VLM's image size) per view,
-    with every decoded frame cached (see ``CACHE_FRAMES``)."""
-
-    SHIFT = 4
-    # Decoded frames kept by the reader: all of them for a small dataset (50 demos at 64 px: about 70 MB), so each
-    # frame is decoded once per run instead of once per sample (the reader's default LRU of 512 frames thrashes
-    # under random sampling: about 11 ms per sample, as long as the tiny model's forward and backward).
-    CACHE_FRAMES = 200_000
-
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
-        super().__init__(*args, **kwargs)
-        self.reader.image_cache_frames = max(int(self.reader.image_cache_frames), self.CACHE_FRAMES)
-
-    def __getitem__(self, i: int) -> dict[str, Any]:
-        s = super().__getitem__(i)
-        pad = int(self.SHIFT)
-        if pad <= 0:
-            return s
-        size = self.cfg.vlm.image_size
-        views = set(s["images"]) | set(s["wrist_history"])
-        for v in sorted(views):
-            dy, dx = (int(d) for d in torch.randint(-pad, pad + 1, (2,)))
-            if v in s["images"]:
-                s["images"][v] = shift_images(s["images"][v], pad, dy, dx)  # (3, S, S)
-            if v in s["wrist_history"]:
-                sw = s["wrist_history"][v].shape[-1]
-                r = sw / size
-                pw = max(1, round(pad * r))
-                ddy, ddx = round(dy * r), round(dx * r)
-                # (3, h, Sw, Sw) -> frames first, shift, back; history and future share the shift
-                for key in ("wrist_history", "wrist_future"):
-                    clip = s[key][v].permute(1, 0, 2, 3)  # (h, 3, Sw, Sw)
-                    s[key][v] = shift_images(clip, pw, ddy, ddx).permute(1, 0, 2, 3).contiguous()
-        return s
 
 
 def _tag_checkpoint(out: Path, shift: int) -> None:
@@ -142,12 +84,9 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if not rest:
         p.error("expected w2vla-train arguments after --")
-    import w2vla_core.train.trainer as trainer
     from w2vla_core.train import cli
 
-    ShiftAugmentedDataset.SHIFT = int(a.shift)
-    trainer.W2VLADataset = ShiftAugmentedDataset  # the training dataset only; the checkpoint format is unchanged
-    rc = cli.main(rest)
+    rc = cli.main([*rest, "--augment-shift-px", str(int(a.shift))])  # the training dataset only
     out = None
     for i, x in enumerate(rest):
         if x == "--out" and i + 1 < len(rest):

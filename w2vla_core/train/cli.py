@@ -79,6 +79,13 @@ def build_parser() -> argparse.ArgumentParser:
     g = p.add_argument_group("run")
     a = g.add_argument
     a(
+        "--recipe",
+        metavar="NAME|FILE",
+        help="run a training recipe: its stages in order on --dataset into --out (w2vla_core.train.recipe; "
+        "--list-recipes names the built-in ones); other flags override every stage",
+    )
+    a("--list-recipes", action="store_true", help="print the built-in recipes and exit")
+    a(
         "--config",
         metavar="FILE",
         help="JSON file of TrainConfig fields (nested 'model' and 'optim'); flags override it",
@@ -127,6 +134,12 @@ def build_parser() -> argparse.ArgumentParser:
     a("--batch-size", type=int, metavar="B", help=f"samples per micro-batch per process (default {_D.batch_size})")
     a("--grad-accum", type=int, metavar="K", help=f"micro-batches per optimizer step (default {_D.grad_accum})")
     a("--seed", type=int, help=f"seed of init, data order and noise (default {_D.seed})")
+    a(
+        "--augment-shift-px",
+        type=int,
+        metavar="N",
+        help="random-shift augmentation of every view by up to N px at the VLM's image size (default 0 = off)",
+    )
     a(
         "--workers",
         dest="num_workers",
@@ -226,7 +239,7 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-_CLI_ONLY = {"config", "model_set", "ckpt", "eval_episodes", "log_level", "print_config"}
+_CLI_ONLY = {"config", "model_set", "ckpt", "eval_episodes", "log_level", "print_config", "recipe", "list_recipes"}
 
 
 def merged_config(ns: argparse.Namespace) -> TrainConfig:
@@ -287,6 +300,25 @@ def _eval_only(ns: argparse.Namespace, tc: TrainConfig) -> dict[str, Any]:
     return {**ev, "episodes": list(episodes), "checkpoint": str(ns.ckpt)}
 
 
+def _run_recipe(parser: argparse.ArgumentParser, ns: argparse.Namespace) -> int:
+    """`--recipe`: every stage of the recipe; the flags given (other than --dataset/--out/--seed) override them."""
+    from w2vla_core.train.recipe import load_recipe, run_recipe
+
+    if not getattr(ns, "dataset", None) or not getattr(ns, "out", None):
+        parser.error("--recipe needs --dataset PATH and --out DIR")
+    given = {k: v for k, v in vars(ns).items() if k not in _CLI_ONLY and k not in ("dataset", "out", "seed")}
+    try:
+        recipe = load_recipe(ns.recipe)
+        overrides = merged_config(argparse.Namespace(**given)).to_dict()  # parses camera maps and episode lists
+        overrides = {k: overrides[k] for k in given}
+        summary = run_recipe(recipe, ns.dataset, ns.out, seed=getattr(ns, "seed", 0), overrides=overrides)
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"w2vla-train: error: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps({k: summary[k] for k in ("recipe", "checkpoint", "steps", "seed", "cpu_s_this_run", "stages")}))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     ns = parser.parse_args(argv)
@@ -296,6 +328,13 @@ def main(argv: list[str] | None = None) -> int:
         stream=sys.stderr,
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
     )
+    if getattr(ns, "list_recipes", False):
+        from w2vla_core.train.recipe import describe
+
+        print(describe())
+        return 0
+    if getattr(ns, "recipe", None):
+        return _run_recipe(parser, ns)
     try:
         tc = merged_config(ns)
     except (ValueError, FileNotFoundError) as exc:

@@ -113,6 +113,9 @@ class TrainConfig:
     resume: str | None = None
     # View name -> camera key ({"main": "observation.images.corner", "wrist": ...}); None = inferred.
     camera_map: Mapping[str, str] | None = None
+    # Random-shift augmentation of every view, in pixels at the VLM's image size (0 = off;
+    # w2vla_core.data.augment.ShiftAugmentedDataset).
+    augment_shift_px: int = 0
     # Override the CoT loss weight (forced to 0 without annotations).
     lambda_cot: float | None = None
     # Override the wrist loss weight.
@@ -487,7 +490,13 @@ def train(tc: TrainConfig) -> TrainResult:
     train_eps, val_eps = _split_episodes(tc, reader)
     cfg = build_model_config(tc, reader, has_cot=True)  # CoT presence is known once the dataset is open
     mp = resolve_mixed_precision(tc.mixed_precision, cfg, use_cuda)
-    dataset = W2VLADataset(
+    dataset_cls: Any = W2VLADataset
+    augment: dict[str, Any] = {}
+    if tc.augment_shift_px:
+        from w2vla_core.data.augment import ShiftAugmentedDataset
+
+        dataset_cls, augment = ShiftAugmentedDataset, {"shift_px": int(tc.augment_shift_px)}
+    dataset = dataset_cls(
         tc.dataset,
         cfg,
         tc.camera_map,
@@ -495,6 +504,7 @@ def train(tc: TrainConfig) -> TrainResult:
         reader=reader,
         stats_source=tc.stats_source,
         cot_labels=tc.cot_labels,
+        **augment,
     )
     if not dataset.has_cot and cfg.loss.lambda_cot > 0:
         logger.warning(

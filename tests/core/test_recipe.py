@@ -1,0 +1,146 @@
+"""`w2vla-train --recipe`: stages chained through init_weights, a finished run is not retrained, a changed run is
+refused, the last stage is installed as a servable checkpoint with the recipe's record; the built-in recipe loads;
+bad recipes name what is wrong; the random-shift augmentation moves content and keeps clips aligned."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+pytest.importorskip("pyarrow")
+pytest.importorskip("accelerate")
+
+from w2vla_core.checkpoint import load_checkpoint
+from w2vla_core.config import get_config
+from w2vla_core.data.augment import ShiftAugmentedDataset, shift_images
+from w2vla_core.data.lerobot_writer import LeRobotWriter, demo_features, write_demo_dataset
+from w2vla_core.train import recipe as rc
+from w2vla_core.train.cli import main
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory):
+    return write_demo_dataset(tmp_path_factory.mktemp("recipe") / "ds", episodes=3, length=[10, 9, 11], fps=15)
+
+
+def _recipe_file(tmp_path, **base):
+    doc = {
+        "name": "two-stage",
+        "description": "test",
+        "base": {"preset": "tiny", "batch_size": 2, "warmup_steps": 1, "log_every": 1, "tensorboard": False, **base},
+        "stages": [
+            {"name": "first", "first_episodes": 2, "steps": 2, "state_dim": 0},
+            {"name": "second", "steps": 2, "lr_scale": 0.5},
+        ],
+    }
+    p = tmp_path / "two.json"
+    p.write_text(json.dumps(doc))
+    return p
+
+
+def test_a_recipe_chains_its_stages_installs_the_last_and_does_not_retrain(root, tmp_path):
+    recipe = rc.load_recipe(_recipe_file(tmp_path, augment_shift_px=2))
+    out = tmp_path / "run"
+    cfgs = rc.stage_configs(recipe, root, out, seed=5)
+    assert [c.seed for c in cfgs] == [5, 6]
+    assert cfgs[0].episodes == [0, 1] and cfgs[1].episodes is None
+    assert cfgs[1].init_weights == cfgs[0].out and cfgs[0].init_weights is None
+    assert cfgs[1].lr_scale == 0.5 and cfgs[0].state_dim == 0
+
+    lines: list[str] = []
+    summary = rc.run_recipe(recipe, root, out, seed=5, overrides={"progress": False}, say=lines.append)
+    assert [r["stage"] for r in summary["stages"]] == ["first", "second"]
+    assert all(r["cpu_s"] > 0 and r["steps"] == 2 for r in summary["stages"])
+    assert "ETA" in lines[1]  # the second stage's line estimates from the first's seconds per step
+    ck = load_checkpoint(out)  # the installed checkpoint is servable
+    last = load_checkpoint(cfgs[1].out)
+    for (k, a), (_, b) in zip(ck.model.state_dict().items(), last.model.state_dict().items(), strict=True):
+        assert torch.equal(a, b), k
+    assert json.loads((out / "recipe.json").read_text())["seed"] == 5
+
+    before = [(p, p.stat().st_mtime_ns) for p in sorted((out / "stages").rglob("model.safetensors"))]
+    lines.clear()
+    rc.run_recipe(recipe, root, out, seed=5, overrides={"progress": False}, say=lines.append)
+    assert sum("done, skipped" in line for line in lines) == 2
+    assert before == [(p, p.stat().st_mtime_ns) for p in sorted((out / "stages").rglob("model.safetensors"))]
+
+    with pytest.raises(ValueError, match="another config .*seed"):
+        rc.run_recipe(recipe, root, out, seed=6, overrides={"progress": False}, say=lines.append)
+
+
+def test_the_cli_runs_a_recipe_and_prints_its_summary(root, tmp_path, capsys):
+    out = tmp_path / "cli"
+    code = main(["--recipe", str(_recipe_file(tmp_path)), "--dataset", str(root), "--out", str(out), "--no-progress"])
+    assert code == 0
+    doc = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert doc["recipe"] == "two-stage" and doc["checkpoint"] == str(out)
+    assert (out / "model.safetensors").is_file()
+
+
+def test_the_built_in_recipe_loads_and_bad_recipes_name_the_problem(tmp_path):
+    assert "metaworld-pick-place" in rc.list_recipes()
+    r = rc.load_recipe("metaworld-pick-place")
+    assert [s.name for s in r.stages] == ["vision", "state", "all-data"] and r.total_steps == 27000
+    assert r.base["augment_shift_px"] == 4
+    with pytest.raises(ValueError, match="built-in recipe name .*metaworld-pick-place"):
+        rc.load_recipe("nope")
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"stages": [{"name": "a", "stepz": 3}]}))
+    with pytest.raises(ValueError, match=r"stages\[0\].*unknown fields \['stepz'\]"):
+        rc.load_recipe(bad)
+    bad.write_text(json.dumps({"stages": [{"name": "a", "dataset": "/x"}]}))
+    with pytest.raises(ValueError, match="set by the runner"):
+        rc.load_recipe(bad)
+
+
+def test_shift_moves_content_and_keeps_clip_frames_aligned():
+    x = torch.zeros(1, 3, 8, 8)
+    x[0, :, 3, 4] = 1.0
+    x[0, :, :, 0] = 0.5
+    y = shift_images(x, 2, 1, -2)  # content moves by (-1, +2)
+    assert y[0, 0, 2, 6] == 1.0 and y[0, 0, 3, 4] == 0.0
+    assert torch.all(y[0, 0, :, 0:3] == 0.5)  # the border replicated into the gap
+    assert torch.equal(shift_images(x, 2, 0, 0), x)
+    clip = torch.rand(3, 4, 3, 8, 8)
+    z = shift_images(clip, 2, 1, 1)
+    for f in range(4):
+        assert torch.equal(z[:, f], shift_images(clip[:, f], 2, 1, 1))
+
+
+@pytest.fixture(scope="module")
+def textured(tmp_path_factory):
+    """Two episodes of random images (the demo dataset's frames are uniform, which a shift leaves unchanged)."""
+    rng = np.random.default_rng(0)
+    w = LeRobotWriter(
+        tmp_path_factory.mktemp("tex") / "ds", fps=10.0, features=demo_features(32, 32, 4, 4, ("main", "wrist"), False)
+    )
+    for _ in range(2):
+        t = 8
+        frames = {
+            f"observation.images.{c}": rng.integers(0, 256, (t, 32, 32, 3), dtype=np.uint8) for c in ("main", "wrist")
+        }
+        frames["observation.state"] = rng.normal(size=(t, 4)).astype(np.float32)
+        frames["action"] = rng.normal(size=(t, 4)).astype(np.float32)
+        w.add_episode(frames, "pick up the red cube")
+    return w.finalize()
+
+
+def test_the_augmented_dataset_shifts_views_and_wrist_clips_together(textured):
+    root = textured
+    cfg = get_config("tiny")
+    cams = {"main": "observation.images.main", "wrist": "observation.images.wrist"}
+    plain = ShiftAugmentedDataset(root, cfg, camera_map=cams, shift_px=0)
+    torch.manual_seed(0)
+    aug = ShiftAugmentedDataset(root, cfg, camera_map=cams, shift_px=3)
+    changed = 0
+    for i in range(4):
+        a, b = aug[i], plain[i]
+        for key in ("wrist_history", "wrist_future"):
+            assert a[key]["wrist"].shape == b[key]["wrist"].shape
+        changed += int(not torch.equal(a["images"]["main"], b["images"]["main"]))
+    assert changed >= 2  # a zero shift (1 in 49 per view) cannot explain unchanged samples
+    with pytest.raises(ValueError, match="augment_shift_px: expected an int >= 0"):
+        ShiftAugmentedDataset(root, cfg, camera_map=cams, shift_px=-1)

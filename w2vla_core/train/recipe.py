@@ -1,0 +1,286 @@
+"""Training recipes: a named sequence of `w2vla-train` stages in one command, from recorded data to a checkpoint.
+
+    MUJOCO_GL=egl w2vla-sim record --env metaworld/pick-place-v3 --episodes 200 --size 64 --seed 0 --out data/pp200
+    w2vla-train --recipe metaworld-pick-place --dataset data/pp200 --out runs/pp --seed 0
+    w2vla-train --recipe my_recipe.json --dataset D --out O          # a recipe file of your own
+    w2vla-train --list-recipes
+
+A recipe is a JSON file (the built-in ones are ``w2vla_core/train/recipes/<name>.json``)::
+
+    {"name": "...", "description": "...", "record": "<the command that records its data>",
+     "base": {<TrainConfig fields every stage shares>},
+     "stages": [{"name": "vision", "first_episodes": 50, "seed_offset": 0, <TrainConfig fields of this stage>},
+                ...]}
+
+Stage ``i`` trains ``base`` merged with its own fields (``model`` and ``optim`` merged key by key) on ``--dataset``
+into ``OUT/stages/<i>-<name>``, starting from stage ``i - 1``'s weights (``init_weights``: tensors matching by name
+and shape; a state encoder a stage adds starts fresh), with seed ``--seed + seed_offset``. ``first_episodes: N``
+trains on the dataset's first N episodes. When every stage is done the last one's servable files (``config.json``,
+``model.safetensors``, ``vlm/``, ``tokenizer/``, ``normalization.json``) are copied to ``OUT``, which
+``w2vla-serve --ckpt OUT`` loads, and ``OUT/recipe.json`` records the stages, their configs, seeds, wall and CPU
+time.
+
+Interrupted runs continue: a finished stage (its ``recipe_stage.json`` matches the config it would train now) is
+skipped, an unfinished one resumes from its ``trainer_state``. A stage folder holding a different config is refused
+(pass another ``--out``). Before each stage one line on stderr gives the stage, its steps, the steps done and left,
+and an ETA from the seconds per step measured so far; each stage shows the trainer's own progress bar.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import shutil
+import sys
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from w2vla_core.train.trainer import TrainConfig
+
+__all__ = ["RECIPE_DIR", "Recipe", "Stage", "list_recipes", "load_recipe", "run_recipe", "stage_configs"]
+
+logger = logging.getLogger(__name__)
+
+RECIPE_DIR = Path(__file__).resolve().parent / "recipes"
+SERVABLE = ("config.json", "model.safetensors", "vlm", "tokenizer", "normalization.json")
+STAGE_MARKER = "recipe_stage.json"
+# Fields a recipe may not set: the runner sets them per stage.
+_RUNNER_FIELDS = ("dataset", "out", "init_weights", "resume", "seed")
+
+
+@dataclass(frozen=True)
+class Stage:
+    name: str
+    # TrainConfig fields of this stage (over the recipe's base).
+    fields: Mapping[str, Any]
+    # Train on the dataset's first N episodes (None: all, or what `fields["episodes"]` says).
+    first_episodes: int | None = None
+    # This stage's seed is the run's seed plus this.
+    seed_offset: int = 0
+
+
+@dataclass(frozen=True)
+class Recipe:
+    name: str
+    description: str
+    base: Mapping[str, Any]
+    stages: tuple[Stage, ...]
+    # How the recipe's data is recorded (documentation; printed by --list-recipes).
+    record: str = ""
+    source: str = ""
+
+    @property
+    def total_steps(self) -> int:
+        return sum(int(_merged(self.base, s.fields).get("steps", TrainConfig().steps)) for s in self.stages)
+
+
+def list_recipes() -> list[str]:
+    """Names of the built-in recipes."""
+    return sorted(p.stem for p in RECIPE_DIR.glob("*.json"))
+
+
+def _merged(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in over.items():
+        if k in ("model", "optim") and isinstance(v, Mapping) and isinstance(out.get(k), Mapping):
+            out[k] = _deep(out[k], v)
+        else:
+            out[k] = v
+    return out
+
+
+def _deep(a: Mapping[str, Any], b: Mapping[str, Any]) -> dict[str, Any]:
+    out = dict(a)
+    for k, v in b.items():
+        out[k] = _deep(out[k], v) if isinstance(v, Mapping) and isinstance(out.get(k), Mapping) else v
+    return out
+
+
+def load_recipe(name_or_path: str | Path) -> Recipe:
+    """A built-in recipe by name, or a recipe JSON file; ValueError naming what is wrong (and the known names)."""
+    p = Path(name_or_path)
+    if not p.is_file():
+        p = RECIPE_DIR / f"{name_or_path}.json"
+        if not p.is_file():
+            raise ValueError(
+                f"recipe: expected a built-in recipe name {list_recipes()} or a recipe JSON file, got {str(name_or_path)!r}"
+            )
+    try:
+        doc = json.loads(p.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"recipe {p}: expected a JSON object ({e})") from None
+    if not isinstance(doc, dict) or not isinstance(doc.get("stages"), list) or not doc["stages"]:
+        raise ValueError(f"recipe {p}: expected a JSON object with a non-empty 'stages' list")
+    unknown = set(doc) - {"name", "description", "record", "base", "stages"}
+    if unknown:
+        raise ValueError(f"recipe {p}: unknown keys {sorted(unknown)}")
+    base = dict(doc.get("base") or {})
+    stages = []
+    for i, s in enumerate(doc["stages"]):
+        if not isinstance(s, dict) or not isinstance(s.get("name"), str) or not s["name"]:
+            raise ValueError(f"recipe {p}: stages[{i}]: expected an object with a 'name'")
+        fields = {k: v for k, v in s.items() if k not in ("name", "first_episodes", "seed_offset")}
+        first = s.get("first_episodes")
+        if first is not None and (not isinstance(first, int) or isinstance(first, bool) or first < 1):
+            raise ValueError(f"recipe {p}: stages[{i}].first_episodes: expected an int >= 1, got {first!r}")
+        stages.append(Stage(s["name"], fields, first, int(s.get("seed_offset", i))))
+    for where, d in [("base", base)] + [(f"stages[{i}]", s.fields) for i, s in enumerate(stages)]:
+        taken = [k for k in _RUNNER_FIELDS if k in d]
+        if taken:
+            raise ValueError(f"recipe {p}: {where}: {taken} are set by the runner (--dataset, --out, --seed)")
+        try:
+            TrainConfig.from_dict(_merged(base, d) if where != "base" else d)  # unknown fields, bad values
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"recipe {p}: {where}: {e}") from None
+    return Recipe(
+        name=str(doc.get("name") or p.stem),
+        description=str(doc.get("description", "")),
+        base=base,
+        stages=tuple(stages),
+        record=str(doc.get("record", "")),
+        source=str(p),
+    )
+
+
+def stage_configs(
+    recipe: Recipe,
+    dataset: str | Path,
+    out: str | Path,
+    *,
+    seed: int = 0,
+    overrides: Mapping[str, Any] | None = None,
+) -> list[TrainConfig]:
+    """The TrainConfig of every stage: base < stage < `overrides` (e.g. {"device": "cpu", "progress": False})."""
+    out = Path(out)
+    cfgs: list[TrainConfig] = []
+    for i, s in enumerate(recipe.stages):
+        d = _merged(_merged(recipe.base, s.fields), dict(overrides or {}))
+        if s.first_episodes is not None:
+            d["episodes"] = list(range(s.first_episodes))
+        d.update(
+            dataset=str(dataset),
+            out=str(out / "stages" / f"{i + 1}-{s.name}"),
+            seed=int(seed) + s.seed_offset,
+            init_weights=cfgs[-1].out if cfgs else d.get("init_weights"),
+        )
+        cfgs.append(TrainConfig.from_dict(d))
+    return cfgs
+
+
+def _stage_record(tc: TrainConfig) -> dict[str, Any]:
+    d = tc.to_dict()
+    for k in ("progress", "tensorboard", "log_every", "num_workers", "resume"):
+        d.pop(k, None)  # how a run is watched, not what it trains
+    return d
+
+
+def _cpu_s() -> float:
+    import resource
+
+    own = resource.getrusage(resource.RUSAGE_SELF)
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+
+def _fmt_s(s: float) -> str:
+    s = max(0.0, s)
+    return f"{int(s // 3600)}h{int(s % 3600 // 60):02d}m" if s >= 3600 else f"{int(s // 60)}m{int(s % 60):02d}s"
+
+
+def run_recipe(
+    recipe: Recipe,
+    dataset: str | Path,
+    out: str | Path,
+    *,
+    seed: int = 0,
+    overrides: Mapping[str, Any] | None = None,
+    say: Any = None,
+) -> dict[str, Any]:
+    """Train every stage (skipping finished ones), install the last stage's servable files in `out`; returns the
+    summary also written to ``out/recipe.json``."""
+    from w2vla_core.train.trainer import train
+
+    say = say or (lambda line: print(line, file=sys.stderr, flush=True))
+    out = Path(out)
+    cfgs = stage_configs(recipe, dataset, out, seed=seed, overrides=overrides)
+    total = sum(tc.steps for tc in cfgs)
+    done_steps, t_run, cpu0 = 0, 0.0, _cpu_s()
+    rows: list[dict[str, Any]] = []
+    for i, (stage, tc) in enumerate(zip(recipe.stages, cfgs, strict=True)):
+        sdir = Path(tc.out)
+        marker = sdir / STAGE_MARKER
+        want = _stage_record(tc)
+        if marker.is_file():
+            have = json.loads(marker.read_text())
+            if have.get("config") != want:
+                diff = sorted(
+                    k for k in set(want) | set(have.get("config", {})) if want.get(k) != have["config"].get(k)
+                )
+                raise ValueError(
+                    f"recipe: {sdir} holds a finished stage trained with another config (fields {diff} differ); "
+                    "pass another --out"
+                )
+            say(f"[recipe {recipe.name}] stage {i + 1}/{len(cfgs)} {stage.name!r}: done, skipped")
+            done_steps += tc.steps
+            rows.append(have["row"])
+            continue
+        resume = "auto" if (sdir / "trainer_state").exists() else None
+        left = total - done_steps
+        eta = f", ETA {_fmt_s(left * t_run / done_steps)}" if done_steps and t_run > 0 else ""
+        say(
+            f"[recipe {recipe.name}] stage {i + 1}/{len(cfgs)} {stage.name!r}: {tc.steps} steps "
+            f"({done_steps} of {total} done, {left} left{eta}){' resuming' if resume else ''} -> {sdir}"
+        )
+        t0, c0 = time.monotonic(), _cpu_s()
+        result = train(dataclasses.replace(tc, resume=resume))
+        wall, cpu = time.monotonic() - t0, _cpu_s() - c0
+        t_run += wall
+        done_steps += tc.steps
+        row = {
+            "stage": stage.name,
+            "steps": tc.steps,
+            "seed": tc.seed,
+            "init_weights": tc.init_weights,
+            "wall_s": round(wall, 1),
+            "cpu_s": round(cpu, 1),
+            "losses": result.losses,
+        }
+        rows.append(row)
+        marker.write_text(json.dumps({"config": want, "row": row}, indent=2))
+    last = Path(cfgs[-1].out)
+    for name in SERVABLE:
+        src, dst = last / name, out / name
+        if dst.is_dir():
+            shutil.rmtree(dst)
+        if src.is_dir():
+            shutil.copytree(src, dst)
+        elif src.is_file():
+            shutil.copyfile(src, dst)
+    summary = {
+        "recipe": recipe.name,
+        "source": recipe.source,
+        "dataset": str(dataset),
+        "seed": int(seed),
+        "checkpoint": str(out),
+        "steps": total,
+        "cpu_s_this_run": round(_cpu_s() - cpu0, 1),
+        "stages": rows,
+        "configs": [_stage_record(tc) for tc in cfgs],
+    }
+    (out / "recipe.json").write_text(json.dumps(summary, indent=2))
+    say(f"[recipe {recipe.name}] done: {out} ({total} steps)")
+    return summary
+
+
+def describe(names: Sequence[str] | None = None) -> str:
+    """One paragraph per built-in recipe (for --list-recipes)."""
+    parts = []
+    for n in names or list_recipes():
+        r = load_recipe(n)
+        stages = ", ".join(f"{s.name}" for s in r.stages)
+        parts.append(f"{r.name}: {r.description}\n  stages: {stages} ({r.total_steps} steps)\n  data: {r.record}")
+    return "\n".join(parts)
