@@ -25,10 +25,10 @@ import sys
 from pathlib import Path
 
 from w2vla_core.data.augment import ShiftAugmentedDataset, shift_images
+from w2vla_core.train.recipe import SERVABLE, copy_servable
 
 __all__ = ["SERVABLE", "ShiftAugmentedDataset", "install", "main", "shift_images"]
 
-SERVABLE = ("config.json", "model.safetensors", "vlm", "tokenizer", "normalization.json")
 ASSETS = Path(__file__).resolve().parent / "assets"
 
 
@@ -47,22 +47,16 @@ def _tag_checkpoint(out: Path, shift: int) -> None:
 
 def install(run: str | Path, preset: str = "tiny") -> Path:
     """Copy the servable files of a training run into ``w2vla_sim/assets/<preset>/`` (replacing what is there)."""
-    src = Path(run)
-    missing = [n for n in SERVABLE if not (src / n).exists() and n != "normalization.json"]
-    if missing:
-        raise FileNotFoundError(f"install: {src} lacks {missing} (expected a w2vla-train output folder)")
     dst = ASSETS / preset
+    new = dst.with_name(dst.name + ".new")  # the old files stay until the new ones are complete
+    shutil.rmtree(new, ignore_errors=True)
+    try:
+        copy_servable(run, new)
+    except FileNotFoundError as e:
+        raise FileNotFoundError(f"install: {e}") from None
     if dst.exists():
         shutil.rmtree(dst)
-    dst.mkdir(parents=True)
-    for n in SERVABLE:
-        p = src / n
-        if p.is_dir():
-            shutil.copytree(p, dst / n, copy_function=shutil.copyfile)
-        elif p.is_file():
-            shutil.copyfile(p, dst / n)
-    for f in [dst, *dst.rglob("*")]:  # world-readable (safetensors writes 0600): a non-root server must read it
-        f.chmod(0o755 if f.is_dir() else 0o644)
+    new.rename(dst)
     return dst
 
 

@@ -41,7 +41,17 @@ from typing import Any
 
 from w2vla_core.train.trainer import TrainConfig
 
-__all__ = ["RECIPE_DIR", "Recipe", "Stage", "list_recipes", "load_recipe", "run_recipe", "stage_configs"]
+__all__ = [
+    "RECIPE_DIR",
+    "SERVABLE",
+    "Recipe",
+    "Stage",
+    "copy_servable",
+    "list_recipes",
+    "load_recipe",
+    "run_recipe",
+    "stage_configs",
+]
 
 logger = logging.getLogger(__name__)
 
@@ -191,6 +201,29 @@ def _fmt_s(s: float) -> str:
     return f"{int(s // 3600)}h{int(s % 3600 // 60):02d}m" if s >= 3600 else f"{int(s // 60)}m{int(s % 60):02d}s"
 
 
+def copy_servable(run: str | Path, dst: str | Path) -> Path:
+    """Copy the servable files of a `w2vla-train` output folder (`SERVABLE`; never trainer_state/ or checkpoints/)
+    into `dst`, replacing those already there, world-readable (safetensors writes 0600: a server running as another
+    user must read them). FileNotFoundError when `run` is not a training output."""
+    src, dst = Path(run), Path(dst)
+    missing = [n for n in SERVABLE if not (src / n).exists() and n != "normalization.json"]
+    if missing:
+        raise FileNotFoundError(f"{src} lacks {missing} (expected a w2vla-train output folder)")
+    dst.mkdir(parents=True, exist_ok=True)
+    for n in SERVABLE:
+        p, q = src / n, dst / n
+        if q.is_dir():
+            shutil.rmtree(q)
+        if p.is_dir():
+            shutil.copytree(p, q, copy_function=shutil.copyfile)
+        elif p.is_file():
+            shutil.copyfile(p, q)
+        if q.exists():
+            for f in [q, *q.rglob("*")]:
+                f.chmod(0o755 if f.is_dir() else 0o644)
+    return dst
+
+
 def run_recipe(
     recipe: Recipe,
     dataset: str | Path,
@@ -251,15 +284,7 @@ def run_recipe(
         }
         rows.append(row)
         marker.write_text(json.dumps({"config": want, "row": row}, indent=2))
-    last = Path(cfgs[-1].out)
-    for name in SERVABLE:
-        src, dst = last / name, out / name
-        if dst.is_dir():
-            shutil.rmtree(dst)
-        if src.is_dir():
-            shutil.copytree(src, dst)
-        elif src.is_file():
-            shutil.copyfile(src, dst)
+    copy_servable(cfgs[-1].out, out)
     summary = {
         "recipe": recipe.name,
         "source": recipe.source,
