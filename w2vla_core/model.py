@@ -33,10 +33,14 @@ from w2vla_core.config import W2VLAConfig, get_config
 from w2vla_core.vlm.backbone import QwenVLBackbone, tokens_per_image
 from w2vla_core.vlm.prompt import ACTION_CONTEXT_ROLES, ROLE_LATENT, PromptBatch, PromptBuilder
 from w2vla_core.vlm.tokenizer import SpecialIds, build_image_processor, build_tiny_tokenizer, load_tokenizer
-from w2vla_core.wrist.encoder import build_wrist_encoder
+from w2vla_core.wrist.encoder import build_wrist_encoder, join_wrist_views
 from w2vla_core.wrist.predictor import WristPredictor
 
 logger = logging.getLogger(__name__)
+
+# Supplies a training batch's wrist latents: (frozen encoder, with_future) -> (history, future or None), each
+# (B, T', V*N, D_w). W2VLA.forward calls it inside its own forward, so the encoder it is given is usable under DDP/FSDP.
+WristLatentSource = Callable[[nn.Module, bool], tuple[torch.Tensor, torch.Tensor | None]]
 
 
 @dataclass
@@ -123,16 +127,38 @@ class W2VLA(nn.Module):
     # ----------------------------------------------------------------------------------------------- encoding
     def encode_wrist(self, clips: dict[str, torch.Tensor]) -> torch.Tensor:
         """Wrist clips name -> (B, 3, h, H, W) -> frozen V-JEPA tokens (B, T', V*N, D_w), views concatenated per step."""
+        return self.encode_wrist_clips(clips)[0]
+
+    def encode_wrist_clips(self, *clip_sets: dict[str, torch.Tensor]) -> list[torch.Tensor]:
+        """Several sets of wrist clips (e.g. the history and the future of a training batch) in one frozen-encoder
+        call: every view of every set is concatenated along the batch dim, encoded once, then split; returns one
+        (B_i, T', V*N, D_w) tensor per set, each as `encode_wrist` would give it."""
         views = self.cfg.wrist_views
-        b = clips[views[0]].shape[0]
-        x = torch.cat([clips[v] for v in views], dim=0).float()  # (V*B, 3, h, H, W)
-        z = self.wrist_encoder(x)  # (V*B, T', N, D_w), no grad
-        z = z.view(len(views), b, *z.shape[1:])  # (V, B, T', N, D_w)
-        return z.permute(1, 2, 0, 3, 4).flatten(2, 3)  # (B, T', V*N, D_w)
+        sizes = [c[views[0]].shape[0] for c in clip_sets]
+        x = torch.cat([c[v] for c in clip_sets for v in views], dim=0).float()  # (sum_i V*B_i, 3, h, H, W)
+        z = self.wrist_encoder(x)  # (sum_i V*B_i, T', N, D_w), no grad
+        out, start = [], 0
+        for b in sizes:
+            per_view = [z[start + j * b : start + (j + 1) * b] for j in range(len(views))]  # V x (B_i, T', N, D_w)
+            out.append(join_wrist_views(per_view))
+            start += len(views) * b
+        return out
 
     def encode(self, batch: Batch, *, with_cot: bool = False, mark: Callable[[str], None] | None = None) -> Encoded:
         """The served and trained forward up to the action head's context. `mark(stage)` is called after each of the
         stages "vlm", "wrist_encoder" and "predictor_adapter" (the engine times them there)."""
+        return self._encode(batch, with_cot=with_cot, mark=mark)
+
+    def _encode(
+        self,
+        batch: Batch,
+        *,
+        with_cot: bool,
+        mark: Callable[[str], None] | None = None,
+        wrist_hist: torch.Tensor | None = None,
+    ) -> Encoded:
+        """`encode`, optionally with the wrist history latents already computed (training: one encoder call for
+        history and future, or a cache)."""
         cfg = self.cfg
         prompt = self.prompts.build(batch.instructions, batch.cot if with_cot else None).to(self.device)
         images = torch.stack([batch.images[v] for v in cfg.vlm_views], dim=1)  # (B, V, 3, H, W)
@@ -142,7 +168,8 @@ class W2VLA(nn.Module):
         h_act, h_mask, h_pos = select_positions(hidden, prompt.role_mask(*ACTION_CONTEXT_ROLES))
         if mark:
             mark("vlm")
-        wrist_hist = self.encode_wrist(batch.wrist_history)  # (B, T', V*N, D_w)
+        if wrist_hist is None:
+            wrist_hist = self.encode_wrist(batch.wrist_history)  # (B, T', V*N, D_w)
         if mark:
             mark("wrist_encoder")
         predicted = self.predictor(wrist_hist, latents)  # (B, T', V*N, D_w)
@@ -161,19 +188,69 @@ class W2VLA(nn.Module):
         tokens and channels per sample, then sum(w * l) / max(sum(w), 1) with the per-sample weights w
         (`Batch.wrist_weight`; 0 for a sample whose future runs past the episode end), or the plain mean without."""
         with torch.no_grad():
-            target = self.encode_wrist(future).detach()  # (B, T', V*N, D_w)
-        per_sample = (predicted.float() - target.float()).abs().mean(dim=(1, 2, 3))  # (B,)
+            target = self.encode_wrist(future)  # (B, T', V*N, D_w)
+        return self.wrist_latent_loss(predicted, target, weight)
+
+    @staticmethod
+    def wrist_latent_loss(
+        predicted: torch.Tensor, target: torch.Tensor, weight: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """`wrist_loss` against target latents E(future clip) (B, T', V*N, D_w) already encoded (no grad)."""
+        per_sample = (predicted.float() - target.detach().float()).abs().mean(dim=(1, 2, 3))  # (B,)
         if weight is None:
             return per_sample.mean()
         w = weight.to(per_sample.device, per_sample.dtype).view(-1)
         return (per_sample * w).sum() / w.sum().clamp(min=1.0)
 
-    def forward(self, batch: Batch, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
-        """Training losses {act, wrist, cot, total} for a batch with targets (normalized actions)."""
+    def wrist_latents(self, batch: Batch, with_future: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Frozen-encoder latents of the batch's wrist history and (with_future) future clips, (B, T', V*N, D_w)
+        each, from one encoder call over both clips."""
+        if not with_future:
+            return self.encode_wrist(batch.wrist_history), None
+        assert batch.wrist_future is not None  # Batch.validate(training=True) checks it when the wrist loss is on
+        hist, fut = self.encode_wrist_clips(batch.wrist_history, batch.wrist_future)
+        return hist, fut
+
+    def set_gradient_checkpointing(self, enabled: bool = True) -> None:
+        """Activation checkpointing in training: the Qwen3-VL backbone (transformers' own, non-reentrant), the
+        future-wrist predictor's blocks and the DiT blocks of the action head (torch.utils.checkpoint,
+        use_reentrant=False). Each block's activations are dropped after its forward and recomputed in the backward:
+        less memory, about one more forward of those modules per step; losses and gradients are unchanged. Only
+        active in train mode with gradients on, so inference is unaffected."""
+        qwen = self.vlm.qwen
+        # transformers renamed gradient_checkpointing_enable to activation_checkpointing_enable (the old name warns).
+        if hasattr(qwen, "activation_checkpointing_enable"):
+            if enabled:
+                qwen.activation_checkpointing_enable(activation_checkpointing_kwargs={"use_reentrant": False})
+            else:
+                qwen.activation_checkpointing_disable()
+        elif enabled:
+            qwen.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
+        else:
+            qwen.gradient_checkpointing_disable()
+        self.predictor.gradient_checkpointing = enabled
+        self.action_head.model.gradient_checkpointing = enabled
+
+    def forward(
+        self,
+        batch: Batch,
+        generator: torch.Generator | None = None,
+        wrist_latents: WristLatentSource | None = None,
+    ) -> dict[str, torch.Tensor]:
+        """Training losses {act, wrist, cot, total} for a batch with targets (normalized actions).
+
+        The frozen wrist encoder runs once, on the history and future clips together (`wrist_latents`);
+        `wrist_latents(encoder, with_future)` may supply those latents instead (the trainer's cache,
+        w2vla_core.train.wrist_cache): (history, future or None), each (B, T', V*N, D_w)."""
         batch.validate(self.cfg, training=True)
         lc = self.cfg.loss
         use_cot = lc.lambda_cot > 0 and batch.cot is not None and any(batch.cot)
-        enc = self.encode(batch, with_cot=use_cot)
+        use_wrist = lc.lambda_wrist > 0
+        if wrist_latents is None:
+            hist, future = self.wrist_latents(batch, use_wrist)
+        else:
+            hist, future = wrist_latents(self.wrist_encoder, use_wrist)
+        enc = self._encode(batch, with_cot=use_cot, wrist_hist=hist)
         act = self.action_head.loss(
             enc.context,
             enc.context_mask,
@@ -183,11 +260,11 @@ class W2VLA(nn.Module):
             generator=generator,
         )
         zero = act.new_zeros(())
-        wrist = (
-            self.wrist_loss(enc.predicted, batch.wrist_future, getattr(batch, "wrist_weight", None))
-            if lc.lambda_wrist > 0
-            else zero
-        )
+        if use_wrist:
+            assert future is not None, "wrist_latents: expected future latents when lambda_wrist > 0, got None"
+            wrist = self.wrist_latent_loss(enc.predicted, future, getattr(batch, "wrist_weight", None))
+        else:
+            wrist = zero
         cot = self.vlm.cot_loss(enc.hidden, enc.prompt) if use_cot else zero
         total = act + lc.lambda_cot * cot + lc.lambda_wrist * wrist
         return {"act": act, "wrist": wrist, "cot": cot, "total": total}

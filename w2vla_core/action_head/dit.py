@@ -43,6 +43,7 @@ import math
 import torch
 import torch.nn.functional as F
 from torch import nn
+from torch.utils.checkpoint import checkpoint
 
 from w2vla_core.config import ActionHeadConfig
 
@@ -223,6 +224,8 @@ class CrossAttentionDiT(nn.Module):
         self.norm_out = nn.LayerNorm(cfg.width, eps=1e-6, elementwise_affine=False)
         self.proj_out_1 = nn.Linear(cfg.width, 2 * cfg.width)
         self.proj_out_2 = nn.Linear(cfg.width, cfg.output_dim)
+        # Activation checkpointing of each block in training (W2VLA.set_gradient_checkpointing).
+        self.gradient_checkpointing = False
 
     def _validate(
         self,
@@ -263,8 +266,12 @@ class CrossAttentionDiT(nn.Module):
         self._validate(hidden, context, context_mask, timestep_bucket)
         temb = self.timestep_encoder(timestep_bucket)  # (B, D)
         x = hidden.contiguous()
+        ckpt = self.gradient_checkpointing and self.training and torch.is_grad_enabled()
         for block in self.transformer_blocks:
-            x = block(x, temb, context, context_mask)  # (B, N, D)
+            if ckpt:  # non-reentrant: recomputed in the backward, same dropout masks (the RNG state is restored)
+                x = checkpoint(block, x, temb, context, context_mask, use_reentrant=False)
+            else:
+                x = block(x, temb, context, context_mask)  # (B, N, D)
         shift, scale = self.proj_out_1(F.silu(temb)).chunk(2, dim=-1)  # (B, D) each
         x = self.norm_out(x) * (1 + scale[:, None]) + shift[:, None]  # (B, N, D)
         return self.proj_out_2(x)  # (B, N, output_dim)

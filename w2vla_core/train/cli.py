@@ -213,6 +213,18 @@ def build_parser() -> argparse.ArgumentParser:
         help="autocast precision; auto = bf16 on a GPU that supports it, else none (default auto)",
     )
     a(
+        "--gradient-checkpointing",
+        action="store_true",
+        help="activation checkpointing of the Qwen3-VL layers, the wrist predictor and the DiT blocks: less "
+        "activation memory for about one more forward of them per step; same losses and gradients",
+    )
+    a(
+        "--cache-wrist-latents",
+        metavar="DIR",
+        help="cache the frozen wrist encoder's latents per clip under DIR (computed when first needed, read in later "
+        "epochs and runs; keyed by the encoder weights and the dataset files)",
+    )
+    a(
         "--ddp-find-unused",
         choices=("auto", "on", "off"),
         help="DDP find_unused_parameters (auto: on when a zero loss weight leaves parameters without gradient)",

@@ -141,6 +141,13 @@ class TrainConfig:
     # bfloat16; else no), "no", "bf16", "fp16". Trainable weights are always kept and updated in float32 (master
     # weights); checkpoints store the VLM in the config's vlm.dtype.
     mixed_precision: str = "auto"
+    # Activation checkpointing of the Qwen3-VL backbone, the future-wrist predictor and the DiT blocks: less
+    # activation memory, about one more forward of those modules per step; same losses and gradients.
+    gradient_checkpointing: bool = False
+    # A folder caching the frozen wrist encoder's latents per clip (w2vla_core.train.wrist_cache): computed the first
+    # time a clip is needed, read afterwards (later epochs and runs); keyed by the encoder weights and the dataset
+    # files. None = encode every step.
+    cache_wrist_latents: str | None = None
     # DDP find_unused_parameters: "auto" (on when a loss weight of 0 leaves parameters without gradient), "on", "off".
     ddp_find_unused: str = "auto"
     # Show a tqdm progress bar (main process).
@@ -544,6 +551,21 @@ def train(tc: TrainConfig) -> TrainResult:
             cfg.vlm.dtype,
         )
     model.to(accelerator.device)
+    if tc.gradient_checkpointing:
+        model.set_gradient_checkpointing(True)
+        logger.info("gradient checkpointing: on (Qwen3-VL layers, predictor blocks, DiT blocks)")
+    wrist_cache = None
+    if tc.cache_wrist_latents:
+        from w2vla_core.train.wrist_cache import WristLatentCache
+
+        # Keyed by the weights the run trains with (after --init-weights), before FSDP shards them.
+        wrist_cache = WristLatentCache(
+            tc.cache_wrist_latents,
+            encoder=model.wrist_encoder,
+            dataset=dataset,
+            precision=mp,
+            device_type=accelerator.device.type,
+        )
     ocfg = tc.optim_config()
     if ocfg.warmup_steps >= tc.steps > 0:
         logger.warning(
@@ -676,7 +698,8 @@ def train(tc: TrainConfig) -> TrainResult:
             ctx = accelerator.no_sync(model) if micro < tc.grad_accum - 1 else contextlib.nullcontext()
             with ctx:
                 with accelerator.autocast():
-                    outs = model(batch, generator=gen)
+                    src = wrist_cache.source(idx, batch) if wrist_cache is not None else None
+                    outs = model(batch, generator=gen, wrist_latents=src)
                 accelerator.backward(outs["total"] / tc.grad_accum)
             for k in LOSS_KEYS:
                 acc[k] += float(outs[k].detach()) / tc.grad_accum
@@ -719,6 +742,8 @@ def train(tc: TrainConfig) -> TrainResult:
             save(done, final=False, losses=last)
     bar.close()
     wall = time.perf_counter() - t_loop
+    if wrist_cache is not None:
+        logger.info(wrist_cache.summary())
     if window:
         last = reduced(window)
     if first is None:

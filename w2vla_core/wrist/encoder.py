@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import logging
 import os
+from collections.abc import Sequence
 from typing import Any
 
 import torch
@@ -136,6 +137,14 @@ class HFVJEPA2Encoder(nn.Module):
         t_lat = 1 if t == 1 else t // self.tubelet_size
         n_step = (h // self.patch_size) * (w // self.patch_size)
         return hidden.view(b, t_lat, n_step, self.out_dim)  # (B, T_lat, N, D)
+
+
+def join_wrist_views(per_view: Sequence[torch.Tensor]) -> torch.Tensor:
+    """Encoder outputs of each wrist view, each (B, T_lat, N, D), in the config's view order -> (B, T_lat, V*N, D):
+    the tokens of every view side by side within one latent step (the layout the predictor and adapter read)."""
+    if len(per_view) == 1:
+        return per_view[0]
+    return torch.stack(list(per_view), dim=2).flatten(2, 3)  # (B, T_lat, V, N, D) -> (B, T_lat, V*N, D)
 
 
 def build_wrist_encoder(cfg: WristEncoderConfig) -> FrozenWristEncoder:

@@ -30,6 +30,7 @@ import math
 import torch
 import torch.nn.functional as F
 from torch import nn
+from torch.utils.checkpoint import checkpoint
 
 from w2vla_core.config import PredictorConfig
 
@@ -135,6 +136,8 @@ class WristPredictor(nn.Module):
             PredictorBlock(w, cfg.num_heads, cfg.mlp_ratio, cfg.dropout) for _ in range(cfg.depth)
         )
         self.predictor_norm = nn.LayerNorm(w)
+        # Activation checkpointing of each block in training (W2VLA.set_gradient_checkpointing).
+        self.gradient_checkpointing = False
         self.predictor_proj = nn.Linear(w, wrist_dim)
         if num_views > 1:
             self.view_embeddings = nn.Parameter(torch.randn(num_views, wrist_dim) * 0.02)  # (V, D_w)
@@ -179,8 +182,10 @@ class WristPredictor(nn.Module):
         a = self.action_encoder(interface).unsqueeze(1).expand(b, t, k, x.shape[-1])  # (B, T', K, W)
         x = torch.cat([a, x], dim=2).flatten(1, 2)  # (B, T' (K + V*N), W)
         cos, sin = self.rope_cos.to(x.dtype), self.rope_sin.to(x.dtype)
-        for blk in self.predictor_blocks:
-            x = blk(x, cos, sin)  # bidirectional: no mask
+        ckpt = self.gradient_checkpointing and self.training and torch.is_grad_enabled()
+        for blk in self.predictor_blocks:  # bidirectional: no mask
+            # Non-reentrant checkpoint: the block's activations are recomputed in the backward (same dropout masks).
+            x = checkpoint(blk, x, cos, sin, use_reentrant=False) if ckpt else blk(x, cos, sin)
         x = x.view(b, t, k + n, -1)[:, :, k:]  # (B, T', V*N, W) wrist positions only
         return self.predictor_proj(self.predictor_norm(x))
 
