@@ -1,7 +1,9 @@
-"""``w2vla-sim``: simulator tools. Subcommands ``record`` (expert demonstrations -> LeRobot dataset) and ``list``.
+"""``w2vla-sim``: simulator tools. Subcommands ``record`` (expert demonstrations -> LeRobot dataset), ``expert``
+(the scripted expert's own success rate, one JSON line per env) and ``list``.
 
     MUJOCO_GL=egl w2vla-sim record --env metaworld/pick-place-v3 --episodes 50 --out data/mw-pick-place \
         --size 128 --seed 0 --workers 2
+    MUJOCO_GL=egl w2vla-sim expert --env libero/libero_object/1 --env libero/libero_object/6 --episodes 30
     w2vla-sim list
 
 ``record`` shows a progress bar per episode on stderr and prints one JSON object as its last stdout line::
@@ -28,7 +30,7 @@ def _parser() -> argparse.ArgumentParser:
     from w2vla_sim.envs import DEFAULT_ENV
     from w2vla_sim.record import DEFAULT_SIZE, DEFAULT_TAIL
 
-    p = argparse.ArgumentParser(prog="w2vla-sim", description="W2-VLA simulator tools (Meta-World, gym-aloha).")
+    p = argparse.ArgumentParser(prog="w2vla-sim", description="W2-VLA simulator tools (Meta-World, gym-aloha, LIBERO).")
     p.add_argument("--log-level", default="WARNING", help="logging level (DEBUG, INFO, WARNING, ...)")
     sub = p.add_subparsers(dest="command", required=True)
 
@@ -48,6 +50,11 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--overwrite", action="store_true", help="delete a non-empty --out first")
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
 
+    x = sub.add_parser("expert", help="the scripted expert's own success rate on train layouts (nothing rendered)")
+    x.add_argument("--env", action="append", required=True, help="registry name (repeat for several envs)")
+    x.add_argument("--episodes", type=int, required=True, help="train layouts per env")
+    x.add_argument("--seed", type=int, default=0, help="first train layout index (default 0)")
+
     sub.add_parser("list", help="list registered environment names")
     return p
 
@@ -64,6 +71,19 @@ def main(argv: list[str] | None = None) -> int:
 
         for name in list_envs():
             print(name)
+        return 0
+    if args.command == "expert":
+        from w2vla_sim.eval import wilson
+        from w2vla_sim.record import measure_expert
+
+        for name in args.env:
+            try:
+                row = measure_expert(name, args.episodes, seed=args.seed)
+            except (ValueError, RuntimeError) as e:
+                print(f"w2vla-sim expert: error: {e}", file=sys.stderr)
+                return 2
+            row["wilson95"] = [round(v, 4) for v in wilson(row["successes"], row["episodes"])]
+            print(json.dumps(row), flush=True)
         return 0
     if args.command == "record":
         from w2vla_sim.record import record

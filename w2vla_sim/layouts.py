@@ -29,6 +29,12 @@ LAYOUTS_FILE = "meta/w2vla_layouts.json"  # relative to a recorded dataset root
 SPLITS = ("train", "eval")
 
 
+class LayoutRefused(ValueError):
+    """A train layout seed an adapter will not use (e.g. its placement copies a fixed evaluation layout).
+
+    ``w2vla-sim record`` skips such seeds (listed as ``refused_seeds``) instead of counting an expert failure."""
+
+
 def split_of_seed(seed: int) -> str:
     """Return ``"train"`` or ``"eval"`` for a layout seed; negative seeds raise ``ValueError``."""
     if seed < 0:

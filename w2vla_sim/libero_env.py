@@ -15,7 +15,8 @@ facts and their source lines are in docs/official/libero.md):
 - **Episodes.** ``reset(seed)`` with ``seed`` in ``0 .. 49`` resets to the suite's fixed init state ``seed``
   (``suite.get_task_init_states(task)[seed]``, what the official protocol runs, 50 per task); seeds ``>= 1000``
   (the train split of :mod:`w2vla_sim.layouts`) draw a fresh placement from the task's BDDL regions, seeded, and
-  are refused if it lands within 1 cm of a fixed init state. ``50 .. 999`` are refused (no such init state).
+  are refused (:class:`~w2vla_sim.layouts.LayoutRefused`) if every object lands within
+  :data:`SAME_LAYOUT_TOL_M` (1 mm) of a fixed init state. ``50 .. 999`` are refused (no such init state).
   Then :data:`SETTLE_STEPS` dummy actions (arm still, gripper open) let the objects fall and settle; they are not
   counted in ``steps``. ``env.seed(7)`` once at construction, as the official script.
 - **Step limits.** ``spec.max_episode_steps`` = the official per-suite limit (:data:`MAX_STEPS`), policy steps
@@ -52,7 +53,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import numpy as np
 
 from w2vla_sim.base import EnvSpec, Expert, Observation, SimEnv, StepResult
-from w2vla_sim.layouts import TRAIN_SEED_BASE
+from w2vla_sim.layouts import TRAIN_SEED_BASE, LayoutRefused
 
 log = logging.getLogger(__name__)
 
@@ -72,8 +73,14 @@ STATE_NAMES = ("eef_x", "eef_y", "eef_z", "eef_axis_angle_x", "eef_axis_angle_y"
 ACTION_NAMES = ("dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper")
 GRIPPER_CONVENTIONS = ("open01", "env")
 RENDER_MODES = ("fast", "official")
-# A train placement this close (m, every object) to a fixed init state is refused as an evaluation layout.
-SAME_LAYOUT_TOL_M = 0.01
+# A train placement this close (m, every free object) to a fixed init state is refused as an evaluation layout.
+# LIBERO's placement regions are small: the 50 fixed init states of a libero_object task lie 2-5 mm apart
+# (nearest neighbour, largest per-object gap; libero_object 1/6/8: smallest 2.1-3.3 mm, median 4.2-5.1 mm;
+# libero_spatial 0: 7.7 / 12 mm) and a fresh draw is as far from its nearest init state (libero_object median
+# 5 mm). A 1 cm tolerance refused 97-100 % of fresh libero_object draws (40 seeds per task), so the tolerance is
+# 1 mm: below the spacing of any two evaluation layouts, i.e. it refuses a copy of one, not a fresh draw from the
+# same regions (train and evaluation layouts share LIBERO's placement distribution, as the official demos do).
+SAME_LAYOUT_TOL_M = 0.001
 
 
 def quat2axisangle(quat: np.ndarray) -> np.ndarray:
@@ -342,7 +349,7 @@ class LiberoEnv(SimEnv):
             if pos.size and ref.size:
                 gap = np.abs(ref - pos[None]).max(axis=(1, 2))
                 if float(gap.min()) < SAME_LAYOUT_TOL_M:
-                    raise ValueError(
+                    raise LayoutRefused(
                         f"seed {seed}: its placement is within {SAME_LAYOUT_TOL_M * 100:g} cm of fixed init state "
                         f"{int(gap.argmin())} (evaluation layouts are not used for demonstrations); use another seed"
                     )
@@ -374,9 +381,10 @@ class LiberoEnv(SimEnv):
         return self._steps
 
     def make_expert(self) -> Expert:
-        raise NotImplementedError(
-            f"libero: no scripted expert for {self.spec.name} (LIBERO demonstrations come from the official datasets)"
-        )
+        """The privileged waypoint expert (:class:`w2vla_sim.libero_expert.LiberoPickPlaceExpert`)."""
+        from w2vla_sim.libero_expert import LiberoPickPlaceExpert
+
+        return LiberoPickPlaceExpert(self)
 
     def close(self) -> None:
         if self._renderer is not None:

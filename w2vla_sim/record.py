@@ -6,11 +6,13 @@
 (1000 + ``--seed`` + i, :mod:`w2vla_sim.layouts`), the task's expert runs until ``info["success"]`` and then
 ``tail`` (default 5) more steps, and the episode is kept only if it succeeded within the step limit; layouts
 where the expert failed are skipped (and listed) until ``--episodes`` successful ones are written or
-``max_attempts`` layouts have been tried. Frame ``t`` holds the observation *before* action ``t``.
+``max_attempts`` layout seeds have been drawn (a seed the env refuses, e.g. a LIBERO placement that copies a
+fixed evaluation init state, is skipped and listed, not counted as an attempt). Frame ``t`` holds the
+observation *before* action ``t``.
 
 The dataset is written through ``w2vla_core.data.lerobot_writer.LeRobotWriter`` (images stored as images,
 ``use_videos=False``) with features ``observation.images.<view>`` (uint8 HxWx3 per view of the env),
-``observation.state`` and ``action`` (float32), at the env's control rate (Meta-World 80 Hz, ALOHA 50 Hz),
+``observation.state`` and ``action`` (float32), at the env's control rate (Meta-World 80 Hz, ALOHA 50 Hz, LIBERO 20 Hz),
 one task string per episode (the env's language instruction). The layout seeds used go to
 ``DIR/meta/w2vla_layouts.json`` so evaluation can exclude them.
 
@@ -35,7 +37,7 @@ from typing import Any
 import numpy as np
 
 from w2vla_sim.base import EnvSpec, Expert, SimEnv
-from w2vla_sim.layouts import layout_seeds, write_layouts
+from w2vla_sim.layouts import LayoutRefused, layout_seeds, write_layouts
 
 log = logging.getLogger(__name__)
 
@@ -54,6 +56,7 @@ class EpisodeResult:
     success_step: int | None  # 1-based step at which info["success"] first held
     seconds: float
     frames: dict[str, np.ndarray] | None = field(default=None, repr=False)
+    refused: bool = False  # the env refused the layout (LayoutRefused): no rollout, not an expert failure
 
 
 def run_expert_episode(
@@ -62,7 +65,11 @@ def run_expert_episode(
     """Roll the expert out on layout ``seed``; stop ``tail`` steps after the first success or at the limit."""
     t0 = time.perf_counter()
     spec = env.spec
-    obs = env.reset(seed)
+    try:
+        obs = env.reset(seed)
+    except LayoutRefused as e:
+        log.info("layout seed %d refused by the env: %s", seed, e)
+        return EpisodeResult(seed, False, 0, None, time.perf_counter() - t0, refused=True)
     expert.reset()
     images: dict[str, list[np.ndarray]] = {v: [] for v in spec.views}
     states: list[np.ndarray] = []
@@ -96,6 +103,53 @@ def run_expert_episode(
         seconds=time.perf_counter() - t0,
         frames=frames,
     )
+
+
+def measure_expert(
+    env_name: str, episodes: int, *, seed: int = 0, env_kwargs: dict[str, Any] | None = None
+) -> dict[str, Any]:
+    """The expert's own success on ``episodes`` train layouts (seeds 1000 + ``seed`` + i), nothing written.
+
+    Layouts the env refuses are skipped (``refused_seeds``), not counted. ``env_kwargs`` default to
+    ``{"render": False}`` (no images: the expert reads the simulator). Returns ``successes``, ``episodes``,
+    ``success_rate``, ``mean_success_step``, ``max_episode_steps``, ``failed_seeds``, ``refused_seeds`` and
+    ``cpu_seconds`` (this process).
+    """
+    from w2vla_sim.envs import make_env
+
+    if episodes < 1:
+        raise ValueError(f"episodes: expected >= 1, got {episodes}")
+    if seed < 0:
+        raise ValueError(f"seed: expected >= 0 (a train layout index), got {seed}")
+    t0 = time.process_time()
+    env = make_env(env_name, **({"render": False} if env_kwargs is None else env_kwargs))
+    try:
+        expert = env.make_expert()
+        results: list[EpisodeResult] = []
+        refused: list[int] = []
+        index = seed
+        while len(results) < episodes:
+            if len(refused) > 10 * episodes:
+                raise RuntimeError(f"measure_expert: {env_name} refused {len(refused)} train layouts in a row")
+            res = run_expert_episode(env, expert, layout_seeds("train", 1, start=index)[0], tail=0, keep_frames=False)
+            index += 1
+            (refused.append(res.seed) if res.refused else results.append(res))
+        steps = [r.success_step for r in results if r.success_step is not None]
+        k = len(steps)
+        return {
+            "env": env.spec.name,
+            "prompt": env.spec.prompt,
+            "successes": k,
+            "episodes": len(results),
+            "success_rate": round(k / len(results), 4),
+            "mean_success_step": round(float(np.mean(steps)), 1) if steps else None,
+            "max_episode_steps": env.spec.max_episode_steps,
+            "failed_seeds": [r.seed for r in results if not r.success],
+            "refused_seeds": refused,
+            "cpu_seconds": round(time.process_time() - t0, 1),
+        }
+    finally:
+        env.close()
 
 
 def default_writer_factory() -> WriterFactory:
@@ -162,9 +216,10 @@ def record(
     """Record ``episodes`` successful expert episodes of ``env_name`` into ``out``; returns the summary dict.
 
     The summary has ``episodes`` (written), ``successes`` (successful attempts, = episodes), ``attempts``,
-    ``success_rate``, ``frames``, ``seconds`` (wall, start-up and writing included), ``seconds_per_episode``
-    (wall / attempts), ``rollout_seconds_per_episode`` (mean env + expert + render time), ``out``, ``env``,
-    ``size``, ``fps`` and ``failed_seeds``.
+    ``success_rate`` (successes / attempts: the expert's own success rate on the layouts it tried), ``frames``,
+    ``seconds`` (wall, start-up and writing included), ``seconds_per_episode`` (wall / attempts),
+    ``rollout_seconds_per_episode`` (mean env + expert + render time), ``out``, ``env``,
+    ``size``, ``fps``, ``failed_seeds`` and ``refused_seeds``.
     """
     from tqdm import tqdm
 
@@ -196,6 +251,7 @@ def record(
     seeds = layout_seeds("train", max_attempts, start=seed)
     kept: list[EpisodeResult] = []
     failed: list[int] = []
+    refused: list[int] = []
     rollout_seconds: list[float] = []
     attempts = 0
     frames_total = 0
@@ -205,6 +261,10 @@ def record(
 
     def consume(res: EpisodeResult) -> None:
         nonlocal attempts, frames_total
+        if res.refused:
+            refused.append(res.seed)
+            bar.set_postfix(attempts=attempts, failed=len(failed), refused=len(refused))
+            return
         attempts += 1
         rollout_seconds.append(res.seconds)
         if res.success and len(kept) < episodes:
@@ -265,6 +325,7 @@ def record(
             "train_index_start": seed,
             "frames": [r.steps for r in kept],
             "success_step": [r.success_step for r in kept],
+            "refused_seeds": refused,
         },
     )
     if len(kept) < episodes:
@@ -283,4 +344,5 @@ def record(
         "size": list(spec.image_size),
         "fps": spec.fps,
         "failed_seeds": failed,
+        "refused_seeds": refused,
     }
