@@ -13,9 +13,10 @@ import torch
 
 from w2vla_client.errors import InvalidObservationError, StepOrderError
 from w2vla_client.types import RTCRequest
+from w2vla_core.action_head import rtc
 from w2vla_core.batch import random_batch
 from w2vla_server.config import ServerConfig
-from w2vla_server.engine import Engine, rtc
+from w2vla_server.engine import Engine
 from w2vla_server.testing import make_observation, tiny_model
 
 

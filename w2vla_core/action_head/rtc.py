@@ -1,6 +1,6 @@
 """Real-Time Chunking (Black, Galliker, Levine 2025, arXiv 2506.07339) in normalized action space: RTC-guided
 sampling of the flow-matching action head, beside it in the core (`W2VLA.predict_chunk(guides=...)` uses it; the
-server's `w2vla_server.engine.rtc` only re-exports it).
+server's engine builds the `Guide` of each request).
 
     >>> from w2vla_core.action_head.rtc import prefix_weights, guidance_weight
     >>> [round(float(w), 3) for w in prefix_weights(10, delay=2, executed=4, schedule="linear")]
