@@ -8,8 +8,12 @@ What it measures (benchmarks/README.md explains every number):
 
 1. **In process** (the baseline): one observation (the model's views as uint8 frames at the model's image size, the
    state, a wrist history clip) goes through the engine's own staged path, `Engine.infer_staged` (the code the
-   server runs: VLM -> wrist encoder -> predictor + adapter -> action head, each stage device-synchronized), plus
-   the engine's preprocessing (validate, resize, collate) and postprocessing (copy to the host, unnormalize).
+   server runs: `W2VLA.predict_chunk`, VLM -> wrist encoder -> predictor + adapter -> action head, each stage
+   device-synchronized by its timing hook), plus the engine's preprocessing (validate, resize, collate) and
+   postprocessing (copy to the host, unnormalize). The engine is the server's own, built with
+   `ServerConfig(dtype=--dtype, compile=--compile, compile_mode=--compile-mode)`: the serving dtype's autocast
+   and, compiled, the action head's whole Euler loop under torch.compile. A compiled run first times 3 chunks
+   (the compile) and compares one chunk with the eager loop on the same noise (`head.eager_sampling()`).
    `--chunks` chunks after `--warmup` warm-up ones; p50/p90/p99 per stage and for the whole chunk.
    Action generation rate = chunk length / p50 chunk latency; the run passes when it is > 80 Hz (the W2-VLA paper's
    real-time claim: a 16-action chunk in 183 ms, 87.43 Hz, on its robot).
@@ -62,6 +66,8 @@ except ImportError:  # pragma: no cover - depends on the install
 
 import torch
 
+from w2vla_server.config import COMPILE_MODES
+
 log = logging.getLogger("w2vla.bench")
 
 TRANSPORTS = ("grpc", "http", "zenoh", "openpi")
@@ -112,6 +118,27 @@ def load_avg() -> list[float] | None:
         return [round(v, 2) for v in os.getloadavg()]
     except OSError:  # pragma: no cover - not on Linux
         return None
+
+
+def memory_mib(device: torch.device) -> dict[str, float | None]:
+    """Memory so far, MiB: on CUDA torch's allocated now and peak allocated / reserved on `device` since the process
+    started (weights, activations, compile and CUDA-graph pools); the process's peak resident set on the host."""
+    out: dict[str, float | None] = {
+        "device_allocated": None,
+        "device_peak_allocated": None,
+        "device_peak_reserved": None,
+    }
+    if device.type == "cuda":
+        out["device_allocated"] = torch.cuda.memory_allocated(device) / 2**20
+        out["device_peak_allocated"] = torch.cuda.max_memory_allocated(device) / 2**20
+        out["device_peak_reserved"] = torch.cuda.max_memory_reserved(device) / 2**20
+    try:
+        import resource
+
+        out["host_peak_rss"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
+    except (ImportError, OSError):  # pragma: no cover - not on Linux
+        out["host_peak_rss"] = None
+    return out
 
 
 def parse_sessions(s: str) -> list[int]:
@@ -168,9 +195,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument(
         "--dtype",
         default="auto",
-        choices=("auto", "float32", "bfloat16"),
-        help="model dtype; bfloat16 casts every module and runs inference under torch.autocast "
-        "(auto: bfloat16 on CUDA, float32 on CPU)",
+        choices=("auto", "float32", "bfloat16", "float16"),
+        help="serving dtype (ServerConfig.dtype, w2vla-serve --dtype): bfloat16 / float16 cast every weight and run "
+        "W2VLA.predict_chunk under torch.autocast (auto: bfloat16 on CUDA, float32 on CPU)",
     )
     ap.add_argument(
         "--transports",
@@ -197,8 +224,21 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument(
         "--compile",
         action="store_true",
-        help="torch.compile the action head's velocity field (CUDA: mode reduce-overhead = CUDA graphs "
-        "of the integration step; CPU: inductor default); falls back to eager with a note",
+        help="torch.compile the action head's whole Euler loop (ServerConfig.compile, w2vla-serve --compile; CUDA: "
+        "mode reduce-overhead = CUDA graphs of the loop; CPU: inductor default); falls back to eager with a note",
+    )
+    ap.add_argument(
+        "--compile-mode",
+        default=None,
+        choices=COMPILE_MODES,
+        help="torch.compile mode with --compile (ServerConfig.compile_mode; default: reduce-overhead on CUDA, "
+        "default on CPU)",
+    )
+    ap.add_argument(
+        "--compile-backend",
+        default="inductor",
+        help="torch.compile backend with --compile (ServerConfig.compile_backend; default inductor; aot_eager / "
+        "eager trace without generating code)",
     )
     ap.add_argument(
         "--baseline",
@@ -305,7 +345,7 @@ def build_setup(a: argparse.Namespace, device: torch.device, notes: list[str]) -
     from w2vla_server.launch import load_model, model_of
 
     dname = a.dtype if a.dtype != "auto" else ("bfloat16" if device.type == "cuda" else "float32")
-    dtype = {"float32": torch.float32, "bfloat16": torch.bfloat16}[dname]
+    dtype = getattr(torch, dname)
     ckpt = a.ckpt
     if ckpt is None and a.preset is None:
         found = bundled_checkpoint()
@@ -336,84 +376,36 @@ def param_count(model: Any) -> int:
     return parameter_count(model)
 
 
-def make_engine_class(autocast: torch.dtype | None) -> type:
-    """`Engine` whose staged inference runs under torch.autocast (bfloat16: the predictor is fed float32 VLM states;
-    autocast casts them at each matmul instead of failing on a dtype mismatch). Otherwise the plain Engine."""
-    from w2vla_server.engine import Engine
-
-    if autocast is None:
-        return Engine
-
-    class AutocastEngine(Engine):
-        def infer_staged(self, *args: Any, **kwargs: Any):
-            with torch.autocast(self.device.type, dtype=autocast):
-                return super().infer_staged(*args, **kwargs)
-
-    return AutocastEngine
-
-
 # ----------------------------------------------------------------------------------------------- compile
 @dataclasses.dataclass
 class CompileState:
     requested: bool = False
     active: bool = False
     mode: str | None = None
+    backend: str | None = None
     compile_s: float | None = None
     note: str = "eager"
     max_abs_diff: float | None = None
 
 
-def compiled_velocity(head: Any, device: torch.device) -> tuple[Callable[[], None], Callable[[], None], str]:
-    """Compile the action head's velocity field (one DiT pass = one step of the 4-step Euler loop).
+def compile_check(engine: Any, obs: Any) -> tuple[float, float]:
+    """(seconds of the first 3 chunks, max |compiled - eager|) on one chunk with the same noise.
 
-    The bucket goes in as a (B,) tensor so the four steps share one graph; on CUDA, mode reduce-overhead replays it
-    as a CUDA graph (each step is one graph launch instead of hundreds of kernel launches). Returns
-    (install, uninstall, mode): install puts the compiled function on the head instance (`sample` calls
-    `self.velocity`), uninstall restores the eager method. Nothing is compiled until the first call.
+    `engine` was built with `ServerConfig.compile`, so its action head holds the compiled Euler loop
+    (`FlowMatchingActionHead.compile_sampler`); the first chunk compiles it (and, with CUDA graphs, the next ones
+    record and replay), then the same chunk runs again inside `head.eager_sampling()`, the eager loop.
     """
-    mode = "reduce-overhead" if device.type == "cuda" else "default"
-    eager = head.velocity  # the bound method
-    # dynamic=None: batch 1 stays a static graph; the first other batch size recompiles once with a dynamic batch
-    # dimension, which every later size reuses (on CUDA each new size only records a new CUDA graph).
-    compiled = torch.compile(eager, mode=mode, dynamic=None)
-    mark = getattr(torch.compiler, "cudagraph_mark_step_begin", None) if device.type == "cuda" else None
-
-    def velocity(x, bucket, context, context_mask, state=None):
-        if torch.is_grad_enabled():  # RTC guidance differentiates through it: stay eager
-            return eager(x, bucket, context, context_mask, state)
-        if isinstance(bucket, int):
-            bucket = torch.full((x.shape[0],), bucket, dtype=torch.long, device=x.device)
-        if mark is not None:
-            mark()  # a new CUDA-graph generation: the previous step's output was already consumed
-        return compiled(x, bucket, context, context_mask, state)
-
-    def install() -> None:
-        head.velocity = velocity
-
-    def uninstall() -> None:
-        with contextlib.suppress(AttributeError):
-            del head.velocity
-
-    return install, uninstall, mode
-
-
-def compile_check(
-    engine: Any, obs: Any, install: Callable[[], None], uninstall: Callable[[], None]
-) -> tuple[float, float]:
-    """(warm-up seconds, max |compiled - eager|) on one chunk with the same noise: compiles, then checks."""
     p = engine.preprocessor.prepare(obs)
     batch = engine.preprocessor.collate([(p, p.wrist_history)], engine.device)
     g = torch.Generator().manual_seed(1234)
     noise = torch.randn((1, engine.horizon, engine.action_dim), generator=g)
-    install()
     t0 = time.perf_counter()
     for _ in range(3):  # compile, record (CUDA graphs), replay
         out_c, _ = engine.infer_staged(batch, noise=noise)
     out_c = out_c.detach().float().cpu()
     warm = time.perf_counter() - t0
-    uninstall()
-    out_e, _ = engine.infer_staged(batch, noise=noise)
-    install()
+    with engine.model.action_head.eager_sampling():
+        out_e, _ = engine.infer_staged(batch, noise=noise)
     return warm, float((out_c - out_e.detach().float().cpu()).abs().max())
 
 
@@ -928,6 +920,14 @@ def table(res: dict[str, Any]) -> str:
         f"(at p90 {fmt(r['p90'], 1)}, at p99 {fmt(r['p99'], 1)}); > {res['target_hz']:g} Hz: "
         f"{'YES' if res['verified_80hz'] else 'NO'}"
     )
+    m = res["memory"]
+    dev_mem = (
+        f"device: weights {fmt(m['weights_mib'], 0)} MiB, peak allocated {fmt(m['peak_allocated_mib'], 0)} MiB, "
+        f"peak reserved {fmt(m['peak_reserved_mib'], 0)} MiB; "
+        if m["peak_allocated_mib"] is not None
+        else ""
+    )
+    L.append(f"  memory: {dev_mem}host peak RSS {fmt(m['host_peak_rss_mib'], 0)} MiB")
     if res["transports"]:
         L.append("")
         how = (
@@ -1132,7 +1132,7 @@ def _main(a: argparse.Namespace) -> int:
 
     notes: list[str] = []
     device = resolve_device(a.device)  # before anything heavy: --device cuda without CUDA stops here
-    if a.compile and device.type != "cuda":
+    if a.compile and device.type != "cuda" and a.compile_backend == "inductor":
         notes.append("--compile on CPU: inductor without CUDA graphs (CUDA graphs need a GPU)")
     from w2vla_client.tuning import tune_malloc
 
@@ -1151,17 +1151,15 @@ def _main(a: argparse.Namespace) -> int:
     from w2vla_server.config import ServerConfig
 
     setup = build_setup(a, device, notes)
-    autocast = torch.bfloat16 if setup.dtype == torch.bfloat16 else None
-    Engine = make_engine_class(autocast)
-    from w2vla_server.launch import model_of
+    from w2vla_server.engine import Engine
 
-    inner = model_of(setup.model)
     n_params = param_count(setup.model)
     progress(f"model: {setup.source}, {n_params / 1e9:.3f}B params, {setup.dtype} on {device}")
 
     base_kw: dict[str, Any] = {
         "host": "127.0.0.1",
         "device": str(device),
+        "dtype": str(setup.dtype).replace("torch.", ""),
         "grpc_port": None,
         "http_port": None,
         "zenoh_listen": ("tcp/127.0.0.1:0",),
@@ -1169,15 +1167,22 @@ def _main(a: argparse.Namespace) -> int:
     }
     if a.max_batch is not None:
         base_kw["max_batch"] = a.max_batch
-    # The in-process engine is started like a server's (it warms up on its worker thread and idles there), then
-    # infer_staged runs on this thread. Started matters on a loaded 2-core machine: with a second OpenMP team
-    # alive, libgomp throttles its spin-wait (README, "OpenMP spin-wait"); a never-started engine can measure
-    # 10-100x slower than the same server under the same load.
-    eng0 = Engine(setup.model, ServerConfig(**base_kw))
-    progress("in-process engine: warming up ...")
-    eng0.start(wait=True, timeout=900)
-    if not eng0.ready:
-        raise BenchError(f"the in-process engine did not become ready (state {eng0.state!r})")
+    # The in-process engine is the server's (`w2vla-serve --dtype/--compile`): it casts the weights to the serving
+    # dtype, runs W2VLA.predict_chunk under its autocast and, with compile, has the action head compile its Euler
+    # loop. The other engines below share the model, and so its head's compiled loop.
+    if a.compile and a.compile_backend not in torch.compiler.list_backends(exclude_tags=()):
+        raise BenchError(
+            f"--compile-backend: expected a torch.compile backend (inductor, aot_eager, eager, ...), "
+            f"got {a.compile_backend!r}"
+        )
+    try:
+        cfg0 = ServerConfig(
+            **base_kw, compile=a.compile, compile_mode=a.compile_mode, compile_backend=a.compile_backend
+        )
+    except ValueError as e:
+        raise BenchError(f"--compile-mode/--compile-backend: {e}") from None
+    eng0 = Engine(setup.model, cfg0)
+    mem_weights = memory_mib(device)  # the model on its device in the serving dtype, nothing run yet
     md = eng0.metadata
     size = a.payload_size or md.image_size
     images, state, hist = observation_parts(md, size, a.seed)
@@ -1187,28 +1192,44 @@ def _main(a: argparse.Namespace) -> int:
     obs_stateless = Observation(images=images, state=state, instruction=instruction, wrist_history=hist, stateless=True)
 
     comp = CompileState(requested=a.compile)
-    uninstall = None
+    eager_fallback = contextlib.ExitStack()  # holds head.eager_sampling() open when compiling failed
     if a.compile:
-        install, uninstall, comp.mode = compiled_velocity(inner.action_head, device)
-        progress(f"compiling the action head's velocity field (mode {comp.mode}) ...")
+        comp.mode, comp.backend = eng0.compile_mode, a.compile_backend
+        progress(f"compiling the action head's Euler loop (mode {comp.mode}, backend {comp.backend}) ...")
         try:
-            comp.compile_s, comp.max_abs_diff = compile_check(eng0, obs_stateless, install, uninstall)
+            comp.compile_s, comp.max_abs_diff = compile_check(eng0, obs_stateless)
             comp.active = True
             comp.note = (
-                f"torch.compile(velocity, mode={comp.mode!r}): first 3 chunks {comp.compile_s:.1f} s, "
-                f"max |compiled - eager| = {comp.max_abs_diff:.3g} on one chunk"
+                f"torch.compile(Euler loop, mode={comp.mode!r}, backend={comp.backend!r}): first 3 chunks "
+                f"{comp.compile_s:.1f} s, max |compiled - eager| = {comp.max_abs_diff:.3g} on one chunk"
             )
-            if not comp.max_abs_diff < (5e-2 if setup.dtype == torch.bfloat16 else 1e-3):
+            if not comp.max_abs_diff < (5e-2 if setup.dtype != torch.float32 else 1e-3):
                 notes.append(f"compiled and eager chunks differ by {comp.max_abs_diff:.3g}")
         except Exception as e:
-            uninstall()
+            eager_fallback.enter_context(eng0.model.action_head.eager_sampling())
             comp.note = f"torch.compile failed ({type(e).__name__}: {str(e).splitlines()[0][:300]}); eager instead"
             notes.append(comp.note)
             log.debug("compile failure", exc_info=True)
         progress(f"  {comp.note}")
 
+    # The in-process engine is started like a server's (it warms up on its worker thread and idles there), then
+    # infer_staged runs on this thread. Started matters on a loaded 2-core machine: with a second OpenMP team
+    # alive, libgomp throttles its spin-wait (README, "OpenMP spin-wait"); a never-started engine can measure
+    # 10-100x slower than the same server under the same load.
+    progress("in-process engine: warming up ...")
+    eng0.start(wait=True, timeout=900)
+    if not eng0.ready:
+        raise BenchError(f"the in-process engine did not become ready (state {eng0.state!r})")
+
     progress(f"in process: {a.warmup} warm-up + {a.chunks} chunks ...")
     rec = run_inprocess(eng0, obs_stateless, a.chunks, a.warmup, progress)
+    mem = memory_mib(device)
+    mem_info = {
+        "weights_mib": mem_weights["device_allocated"],
+        "peak_allocated_mib": mem["device_peak_allocated"],
+        "peak_reserved_mib": mem["device_peak_reserved"],
+        "host_peak_rss_mib": mem["host_peak_rss"],
+    }
     horizon = md.action_horizon
     total = pct(rec["total"])
     rate = {k: horizon / (total[k] / 1000.0) for k in ("p50", "p90", "p99")}
@@ -1258,6 +1279,7 @@ def _main(a: argparse.Namespace) -> int:
         "transports": {},
         "parallel": {},
         "notes": notes,
+        "memory": mem_info,
         "baseline": a.baseline,
         "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY") or "unset (libgomp default: spin, then sleep)",
         "malloc_tuned": bool(malloc.get("applied"))
@@ -1388,8 +1410,7 @@ def _main(a: argparse.Namespace) -> int:
             eng2.close(timeout=10)
         res["parallel"] = par
 
-    if uninstall is not None:
-        uninstall()
+    eager_fallback.close()
     res["load_avg_end"] = load_avg()
     if a.plot is None or a.plot.lower() != "none":
         path = (
@@ -1475,9 +1496,13 @@ def summary(res: dict[str, Any]) -> dict[str, Any]:
         "threads": res["threads"],
         "device_name": res["device_name"],
         "dtype": res["dtype"],
-        "compile": {k: res["compile"][k] for k in ("requested", "active", "mode", "compile_s", "max_abs_diff", "note")},
+        "compile": {
+            k: res["compile"][k]
+            for k in ("requested", "active", "mode", "backend", "compile_s", "max_abs_diff", "note")
+        },
         "checkpoint": res["checkpoint"],
         "params_b": res["params_b"],
+        "memory": res["memory"],
         "chunk_len": res["chunk_len"],
         "rate_hz": res["rate_hz"],
         "target_hz": res["target_hz"],

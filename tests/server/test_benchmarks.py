@@ -104,6 +104,9 @@ def test_tiny_in_process_grpc_and_one_session(latency, capsys, tmp_path):
     # ... and again with no compute in between (the transport alone, back to back).
     assert _positive(g["bare_no_compute_overhead_ms"]) and g["bare_no_compute_overhead_ms"] < rt["p50"]
     assert d["malloc_tuned"] is True
+    mem = d["memory"]  # on CPU only the host's peak RSS (the device columns are CUDA's allocator)
+    assert _positive(mem["host_peak_rss_mib"]) and mem["peak_allocated_mib"] is None
+    assert "memory: host peak RSS" in out
     par = d["parallel"]
     assert par["transport"] == "grpc"
     one = par["runs"]["1"]
@@ -169,6 +172,59 @@ def test_json_only_prints_one_line(latency, capsys):
     assert d["transports"] == {} and d["parallel"] == {}
 
 
+@pytest.mark.parametrize("dtype", ["bfloat16", "float16"])
+def test_serving_dtype_and_compiled_loop_against_eager(latency, capsys, dtype):
+    """--dtype and --compile reach the server's Engine (ServerConfig.dtype / .compile): the run reports the dtype, the
+    compiled Euler loop is active and its chunk matches the eager loop's (head.eager_sampling()) on the same noise.
+    aot_eager traces the loop as inductor would, without generating code (seconds on CPU)."""
+    rc = latency.main(
+        [
+            "--preset",
+            "tiny",
+            "--device",
+            "cpu",
+            "--dtype",
+            dtype,
+            "--compile",
+            "--compile-backend",
+            "aot_eager",
+            "--chunks",
+            "2",
+            "--warmup",
+            "1",
+            "--transports",
+            "none",
+            "--sessions",
+            "none",
+            "--plot",
+            "none",
+            "--json-only",
+        ]
+    )
+    d = json.loads(capsys.readouterr().out)
+    assert rc in (0, 1) and d["dtype"] == dtype
+    c = d["compile"]
+    assert c["requested"] and c["active"], c
+    assert c["mode"] == "default" and c["backend"] == "aot_eager"
+    assert _positive(c["compile_s"])
+    assert c["max_abs_diff"] is not None and 0.0 <= c["max_abs_diff"] < 5e-2
+    assert not any("differ" in n or "failed" in n for n in d["notes"]), d["notes"]
+    assert all(_positive(d["stages"][s]) for s in ("vlm", "wrist_encoder", "predictor_adapter", "action_head"))
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--compile", "--compile-mode", "reduce-overhead"], "compile_mode"),  # CUDA graphs on CPU
+        (["--compile", "--compile-backend", "no-such-backend"], "--compile-backend"),
+    ],
+)
+def test_compile_options_that_cannot_run_are_clear_errors(latency, capsys, argv, message):
+    rc = latency.main(["--preset", "tiny", "--device", "cpu", "--transports", "none", "--sessions", "none", *argv])
+    err = capsys.readouterr().err
+    assert rc == 2 and message in err, err
+
+
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks the message on a machine without CUDA")
 def test_cuda_without_cuda_is_a_clear_error(latency, capsys):
     rc = latency.main(["--device", "cuda", "--preset", "w2vla-4b", "--dtype", "bfloat16", "--compile"])
@@ -184,6 +240,7 @@ def test_cuda_without_cuda_is_a_clear_error(latency, capsys):
         ["--sessions", "1,x"],
         ["--chunks", "0"],
         ["--dtype", "float8"],
+        ["--compile-mode", "fastest"],
         ["--ckpt", "a", "--preset", "tiny"],
     ],
 )
