@@ -3,6 +3,8 @@
 
     MUJOCO_GL=egl w2vla-sim record --env metaworld/pick-place-v3 --episodes 50 --out data/mw-pick-place \
         --size 128 --seed 0 --workers 2
+    MUJOCO_GL=egl w2vla-sim record --env libero/libero_object/1 --env libero/libero_object/6 --episodes 20 \
+        --out data/libero-object-2 --size 128           # two LIBERO tasks, 20 episodes each, one dataset
     MUJOCO_GL=egl w2vla-sim expert --env libero/libero_object/1 --env libero/libero_object/6 --episodes 30
     w2vla-sim list
 
@@ -10,7 +12,7 @@
 
     {"episodes": 50, "successes": 50, "attempts": 50, "success_rate": 1.0, "frames": 2900, "seconds": 48.1, ...}
 
-It exits 1 if fewer than ``--episodes`` successful episodes could be recorded within ``--max-attempts``.
+It exits 1 if fewer than ``--episodes`` successful episodes (per env) could be recorded within ``--max-attempts``.
 
 ``eval_main`` is the ``w2vla-eval`` entry point: `w2vla_sim.eval`, or `w2vla_sim.libero_eval` with ``--suite``.
 """
@@ -35,8 +37,14 @@ def _parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
 
     r = sub.add_parser("record", help="record scripted-expert demonstrations on train layouts as a LeRobot dataset")
-    r.add_argument("--env", default=DEFAULT_ENV, help=f"registry name (default {DEFAULT_ENV}; see `w2vla-sim list`)")
-    r.add_argument("--episodes", type=int, required=True, help="successful episodes to write")
+    r.add_argument(
+        "--env",
+        action="append",
+        default=None,
+        help=f"registry name (default {DEFAULT_ENV}; see `w2vla-sim list`); repeat to record several envs with the "
+        "same views, state and action (e.g. LIBERO tasks of one suite) into one dataset",
+    )
+    r.add_argument("--episodes", type=int, required=True, help="successful episodes to write (per env)")
     r.add_argument("--out", required=True, help="dataset root folder (must not exist or be empty)")
     r.add_argument("--size", type=int, default=DEFAULT_SIZE, help=f"square image side in px (default {DEFAULT_SIZE})")
     r.add_argument(
@@ -86,11 +94,13 @@ def main(argv: list[str] | None = None) -> int:
             print(json.dumps(row), flush=True)
         return 0
     if args.command == "record":
+        from w2vla_sim.envs import DEFAULT_ENV
         from w2vla_sim.record import record
 
         try:
+            envs = args.env or [DEFAULT_ENV]
             summary = record(
-                args.env,
+                envs[0] if len(envs) == 1 else envs,
                 args.episodes,
                 args.out,
                 size=args.size,
@@ -105,7 +115,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"w2vla-sim record: error: {e}", file=sys.stderr)
             return 2
         print(json.dumps(summary))
-        return 0 if summary["episodes"] >= args.episodes else 1
+        return 0 if summary["episodes"] >= args.episodes * len(envs) else 1
     raise AssertionError(args.command)  # pragma: no cover - argparse enforces the choices
 
 

@@ -28,7 +28,7 @@ import multiprocessing as mp
 import shutil
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -198,8 +198,97 @@ def _prepare_out(out: Path, overwrite: bool) -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
 
 
-def record(
+@dataclass
+class _EnvRun:
+    """What one env's recording produced (kept episodes, failed and refused layout seeds, counts)."""
+
+    spec: EnvSpec
+    kept: list[EpisodeResult] = field(default_factory=list)
+    failed: list[int] = field(default_factory=list)
+    refused: list[int] = field(default_factory=list)
+    rollout_seconds: list[float] = field(default_factory=list)
+    attempts: int = 0
+    frames: int = 0
+
+
+def _record_env(
+    env: SimEnv,
     env_name: str,
+    kwargs: dict[str, Any],
+    writer: Any,
+    episodes: int,
+    seeds: list[int],
+    *,
+    tail: int,
+    workers: int,
+    progress: bool,
+) -> _EnvRun:
+    """Run ``env``'s expert on ``seeds`` in order until ``episodes`` successes, adding them to ``writer``.
+
+    ``env`` is closed here when ``workers > 1`` (the workers build their own); the caller closes it otherwise."""
+    from tqdm import tqdm
+
+    spec = env.spec
+    run = _EnvRun(spec)
+    bar = tqdm(
+        total=episodes, desc=f"record {spec.name}", unit="ep", file=sys.stderr, disable=not progress, dynamic_ncols=True
+    )
+
+    def consume(res: EpisodeResult) -> None:
+        if res.refused:
+            run.refused.append(res.seed)
+            bar.set_postfix(attempts=run.attempts, failed=len(run.failed), refused=len(run.refused))
+            return
+        run.attempts += 1
+        run.rollout_seconds.append(res.seconds)
+        if res.success and len(run.kept) < episodes:
+            assert res.frames is not None
+            writer.add_episode(frames=res.frames, task=spec.prompt)
+            run.frames += res.steps
+            res.frames = None
+            run.kept.append(res)
+            bar.update(1)
+        elif not res.success:
+            run.failed.append(res.seed)
+            log.info("expert failed on layout seed %d (%d steps); skipped", res.seed, res.steps)
+        bar.set_postfix(attempts=run.attempts, failed=len(run.failed), s_per_ep=f"{res.seconds:.2f}")
+
+    try:
+        if workers == 1:
+            expert = env.make_expert()
+            for s in seeds:
+                if len(run.kept) >= episodes:
+                    break
+                consume(run_expert_episode(env, expert, s, tail=tail))
+        else:
+            env.close()
+            ctx = mp.get_context("spawn")
+            with ProcessPoolExecutor(
+                max_workers=workers, mp_context=ctx, initializer=_worker_init, initargs=(env_name, kwargs)
+            ) as pool:
+                pending: dict[int, Future[EpisodeResult]] = {}
+                nxt = 0  # index into seeds of the next result to consume, in order
+                submitted = 0
+                while nxt < len(seeds) and len(run.kept) < episodes:
+                    # keep a window of about two episodes per worker in flight, never more than still needed
+                    need = episodes - len(run.kept)
+                    while submitted < len(seeds) and submitted - nxt < min(2 * workers, max(need, workers)):
+                        pending[submitted] = pool.submit(_worker_run, seeds[submitted], tail)
+                        submitted += 1
+                    consume(pending.pop(nxt).result())
+                    nxt += 1
+                for f in pending.values():
+                    f.cancel()
+    finally:
+        bar.close()
+    if len(run.kept) < episodes:
+        log.warning("record %s: only %d/%d successful episodes after %d attempts", spec.name, len(run.kept), episodes,
+                    run.attempts)  # fmt: skip
+    return run
+
+
+def record(
+    env_name: str | Sequence[str],
     episodes: int,
     out: str | Path,
     *,
@@ -215,16 +304,21 @@ def record(
 ) -> dict[str, Any]:
     """Record ``episodes`` successful expert episodes of ``env_name`` into ``out``; returns the summary dict.
 
+    ``env_name`` may be several names (same views, image size, state, action and rate, e.g. LIBERO tasks of one
+    suite): ``episodes`` each, one env after the other, into one dataset (one task string per episode); the
+    counts of the summary are then totals, ``env`` is the list of names and ``per_env`` has each env's counts.
+
     The summary has ``episodes`` (written), ``successes`` (successful attempts, = episodes), ``attempts``,
     ``success_rate`` (successes / attempts: the expert's own success rate on the layouts it tried), ``frames``,
     ``seconds`` (wall, start-up and writing included), ``seconds_per_episode`` (wall / attempts),
     ``rollout_seconds_per_episode`` (mean env + expert + render time), ``out``, ``env``,
     ``size``, ``fps``, ``failed_seeds`` and ``refused_seeds``.
     """
-    from tqdm import tqdm
-
     from w2vla_sim.envs import make_env
 
+    names = [env_name] if isinstance(env_name, str) else list(env_name)
+    if not names:
+        raise ValueError("env: expected at least one env name, got none")
     if episodes < 1:
         raise ValueError(f"episodes: expected >= 1, got {episodes}")
     if workers < 1:
@@ -241,96 +335,62 @@ def record(
     t_start = time.perf_counter()
     _check_out(out, overwrite)  # before the (slow) env start-up; nothing is deleted until the env is up
 
-    env = make_env(env_name, **kwargs)  # the spec; also the in-process env when workers == 1
-    spec: EnvSpec = env.spec
-    _prepare_out(out, overwrite)
-    factory = writer_factory or default_writer_factory()
-    writer = factory(
-        out, fps=float(spec.fps), features=spec.lerobot_features(), robot_type=spec.robot_type, use_videos=False
-    )
     seeds = layout_seeds("train", max_attempts, start=seed)
-    kept: list[EpisodeResult] = []
-    failed: list[int] = []
-    refused: list[int] = []
-    rollout_seconds: list[float] = []
-    attempts = 0
-    frames_total = 0
-    bar = tqdm(
-        total=episodes, desc=f"record {spec.name}", unit="ep", file=sys.stderr, disable=not progress, dynamic_ncols=True
-    )
-
-    def consume(res: EpisodeResult) -> None:
-        nonlocal attempts, frames_total
-        if res.refused:
-            refused.append(res.seed)
-            bar.set_postfix(attempts=attempts, failed=len(failed), refused=len(refused))
-            return
-        attempts += 1
-        rollout_seconds.append(res.seconds)
-        if res.success and len(kept) < episodes:
-            assert res.frames is not None
-            writer.add_episode(frames=res.frames, task=spec.prompt)
-            frames_total += res.steps
-            res.frames = None
-            kept.append(res)
-            bar.update(1)
-        elif not res.success:
-            failed.append(res.seed)
-            log.info("expert failed on layout seed %d (%d steps); skipped", res.seed, res.steps)
-        bar.set_postfix(attempts=attempts, failed=len(failed), s_per_ep=f"{res.seconds:.2f}")
-
-    try:
-        if workers == 1:
-            expert = env.make_expert()
-            for s in seeds:
-                if len(kept) >= episodes:
-                    break
-                consume(run_expert_episode(env, expert, s, tail=tail))
-        else:
-            env.close()
-            ctx = mp.get_context("spawn")
-            with ProcessPoolExecutor(
-                max_workers=workers, mp_context=ctx, initializer=_worker_init, initargs=(env_name, kwargs)
-            ) as pool:
-                pending: dict[int, Future[EpisodeResult]] = {}
-                nxt = 0  # index into seeds of the next result to consume, in order
-                submitted = 0
-                while nxt < len(seeds) and len(kept) < episodes:
-                    # keep a window of about two episodes per worker in flight, never more than still needed
-                    need = episodes - len(kept)
-                    while submitted < len(seeds) and submitted - nxt < min(2 * workers, max(need, workers)):
-                        pending[submitted] = pool.submit(_worker_run, seeds[submitted], tail)
-                        submitted += 1
-                    consume(pending.pop(nxt).result())
-                    nxt += 1
-                for f in pending.values():
-                    f.cancel()
-        writer.finalize()
-    finally:
-        bar.close()
-        if workers == 1:
-            env.close()
+    runs: list[_EnvRun] = []
+    writer: Any = None
+    first: EnvSpec | None = None
+    for name in names:
+        env = make_env(name, **kwargs)  # the spec; also the in-process env when workers == 1
+        try:
+            spec: EnvSpec = env.spec
+            if first is None:
+                first = spec
+                _prepare_out(out, overwrite)
+                factory = writer_factory or default_writer_factory()
+                writer = factory(out, fps=float(spec.fps), features=spec.lerobot_features(),
+                                 robot_type=spec.robot_type, use_videos=False)  # fmt: skip
+            elif (spec.lerobot_features(), spec.fps, spec.robot_type) != (
+                first.lerobot_features(),
+                first.fps,
+                first.robot_type,
+            ):
+                raise ValueError(
+                    f"env: {spec.name} does not fit one dataset with {first.name} (expected the same views, image "
+                    f"size, state, action, fps and robot type)"
+                )
+            runs.append(
+                _record_env(env, name, kwargs, writer, episodes, seeds, tail=tail, workers=workers, progress=progress)
+            )
+        finally:
+            if workers == 1:
+                env.close()
+    assert first is not None and writer is not None
+    writer.finalize()
 
     seconds = time.perf_counter() - t_start
-    write_layouts(
-        out,
-        spec.name,
-        [r.seed for r in kept],
-        failed,
-        extra={
-            "size": list(spec.image_size),
-            "fps": spec.fps,
-            "prompt": spec.prompt,
-            "tail": tail,
-            "train_index_start": seed,
-            "frames": [r.steps for r in kept],
-            "success_step": [r.success_step for r in kept],
-            "refused_seeds": refused,
-        },
-    )
-    if len(kept) < episodes:
-        log.warning("record: only %d/%d successful episodes after %d attempts", len(kept), episodes, attempts)
-    return {
+    kept = [r for run in runs for r in run.kept]
+    failed = [s for run in runs for s in run.failed]
+    refused = [s for run in runs for s in run.refused]
+    attempts = sum(run.attempts for run in runs)
+    rollout_seconds = [t for run in runs for t in run.rollout_seconds]
+    frames_total = sum(run.frames for run in runs)
+    spec = first
+    one = len(runs) == 1
+    extra: dict[str, Any] = {
+        "size": list(spec.image_size),
+        "fps": spec.fps,
+        "prompt": spec.prompt if one else [run.spec.prompt for run in runs],
+        "tail": tail,
+        "train_index_start": seed,
+        "frames": [r.steps for r in kept],
+        "success_step": [r.success_step for r in kept],
+        "refused_seeds": refused,
+    }
+    if not one:  # seeds[i] is episode i's layout in the env episode_env[i]
+        extra["episode_env"] = [run.spec.name for run in runs for _ in run.kept]
+    write_layouts(out, spec.name if one else ",".join(run.spec.name for run in runs), [r.seed for r in kept],
+                  failed, extra=extra)  # fmt: skip
+    summary: dict[str, Any] = {
         "episodes": len(kept),
         "successes": len(kept),
         "attempts": attempts,
@@ -340,9 +400,23 @@ def record(
         "seconds_per_episode": round(seconds / max(attempts, 1), 3),
         "rollout_seconds_per_episode": round(float(np.mean(rollout_seconds)) if rollout_seconds else 0.0, 3),
         "out": str(out),
-        "env": spec.name,
+        "env": spec.name if one else [run.spec.name for run in runs],
         "size": list(spec.image_size),
         "fps": spec.fps,
         "failed_seeds": failed,
         "refused_seeds": refused,
     }
+    if not one:
+        summary["per_env"] = [
+            {
+                "env": run.spec.name,
+                "episodes": len(run.kept),
+                "attempts": run.attempts,
+                "success_rate": round(len(run.kept) / max(run.attempts, 1), 4),
+                "frames": run.frames,
+                "failed_seeds": run.failed,
+                "refused_seeds": run.refused,
+            }
+            for run in runs
+        ]
+    return summary

@@ -4,8 +4,10 @@
   official step limit (MuJoCo is deterministic: same init state, same actions, same outcome), after picking it
   up (its height above the floor) and bringing it over the basket (horizontal distance);
 * train layouts (seeds >= 1000) are reproducible and never copy a fixed init state;
-* `record` writes a LeRobot v3 dataset (read back with `LeRobotReader`) with the task's instruction per episode,
-  7-D actions, 8-D state, both views, at 20 Hz, and the layout seeds it used.
+* `record` writes two tasks into one LeRobot v3 dataset (read back with `LeRobotReader`) with each task's
+  instruction per episode, 7-D actions, 8-D state, both views, at 20 Hz, and the layout seeds it used; a layout
+  the env refuses is skipped, not counted as an expert failure;
+* `w2vla-sim expert` prints the expert's success with a Wilson interval.
 
 Skipped when LIBERO is not installed. One env without rendering for the expert; the recorded episode renders at
 64 px and stores 32 px views to keep the CPU cost down.
@@ -81,18 +83,22 @@ def test_record_writes_lerobot_dataset_with_instruction(tmp_path):
     from w2vla_core.data.lerobot import LeRobotReader
 
     out = tmp_path / "ds"
-    summary = record(f"libero/{SUITE}/{TASK}", 1, out, size=32, tail=1, progress=False, env_kwargs={"render_size": 64})
-    assert summary["episodes"] == 1 and summary["env"] == f"libero/{SUITE}/{TASK}"
+    names = [f"libero/{SUITE}/{TASK}", f"libero/{SUITE}/8"]  # two tasks into one dataset
+    summary = record(names, 1, out, size=32, tail=1, progress=False, env_kwargs={"render_size": 64})
+    assert summary["episodes"] == 2 and summary["env"] == names
+    assert [e["episodes"] for e in summary["per_env"]] == [1, 1]
     r = LeRobotReader(out)
-    assert r.num_episodes == 1 and r.num_frames == summary["frames"] and r.fps == 20
+    assert r.num_episodes == 2 and r.num_frames == summary["frames"] and r.fps == 20
     assert r.episode_task(0) == "pick up the butter and place it in the basket"
+    assert r.episode_task(1) == "pick up the chocolate pudding and place it in the basket"
     assert r.column("action").shape == (summary["frames"], 7) and r.column("observation.state").shape[1] == 8
     main = r.frames("observation.images.main", [0, r.num_frames - 1])
     assert main.shape == (2, 32, 32, 3) and main.std() > 1.0  # rendered, not blank
-    gripper = r.column("action")[:, 6]
+    gripper = r.episode_column(0, "action")[:, 6]
     assert set(np.unique(gripper).tolist()) == {0.0, 1.0}  # open01: opened and closed
     layouts = json.loads((out / "meta" / "w2vla_layouts.json").read_text())
-    assert layouts["seeds"] and min(layouts["seeds"]) >= 1000 and layouts["prompt"] == r.episode_task(0)
+    assert len(layouts["seeds"]) == 2 and min(layouts["seeds"]) >= 1000 and layouts["episode_env"] == names
+    assert layouts["prompt"] == [r.episode_task(0), r.episode_task(1)]
 
 
 def test_record_skips_refused_layouts(env, tmp_path, monkeypatch):
