@@ -39,20 +39,32 @@ gathered units      -                                  10 (U_root + 2 U_max): th
 activations         A (below)                          A (the same: FSDP shards state, not activations)
 ==================  =================================  ==========================================================
 
-Activations A, for B samples per GPU, summed over the transformer stacks. For one layer of width h with q = heads x
-head_dim, k = kv_heads x head_dim (K and V each), MLP inner width f (m = 4 tensors of width f for SwiGLU: gate, up,
-act, product; m = 2 for a GELU MLP), the bytes kept for the backward per token are::
+Activations A, for B samples per GPU, summed over the transformer stacks: the tensors autograd keeps for the
+backward under bf16 autocast with float32 master weights. For one layer of width h with q = heads x head_dim,
+k = kv_heads x head_dim, MLP inner width f, the bytes kept per token are::
 
-    a_self  = 4 * 2h  +  2 * (2h + 2q + 2k + m f)  +  d * 2h
-    a_cross = 4 * 2h  +  2 * (2h + 2q + m f)  +  d * 2h       plus per context token:  2 * (c + 2k)
+    a_self  = 2 n_norm 4h  +  2 * ((p_attn + p_mlp) h + 5q + m f)  +  6 (q + k) [QK-norm]  +  2h [dropout]
+    a_cross = 2 n_norm 4h  +  2 * ((1 + p_mlp) h + 3q + m f)  +  6q [QK-norm]  +  2h [dropout]
+              plus per context token  2 * (2c + 2q)
 
-4 bytes for the float32 residual stream (the two norm inputs; fp32 masters under autocast keep it float32), 2 bytes
-for the bf16 matmul inputs and outputs (the two norm outputs as matmul inputs, Q, K, V and the attention output
-that SDPA keeps, the MLP tensors), d = 1 byte of dropout mask per element of the two residual branches when the
-stack has dropout (the DiT: 0.2), c the context width. SDPA (flash / memory-efficient) keeps no L x L score matrix.
-A stack of n layers over T tokens per sample keeps ``B * T * n * a``; with gradient checkpointing it keeps only each
-layer's input, ``B * T * n * 4h``, plus one layer's full activations while that layer is recomputed. Stacks and
-tokens per sample (w2vla-4b, the defaults of ``--text-tokens`` 80 and ``--cot-tokens`` 96):
+* 2 n_norm 4h: the two norms' float32 inputs (the residual stream is float32 with float32 weights); n_norm = 2 for
+  transformers' RMSNorm, which also keeps its normalized output in float32, 1 for LayerNorm;
+* p h: one bf16 copy of a norm output per projection that reads it (autocast casts per op): p_attn = 3 (q, k, v) or
+  1 (a fused qkv, or the query of a cross-attention), p_mlp = 2 for SwiGLU (gate, up), 1 for GELU;
+* 5q: Q, K and V as SDPA keeps them (transformers repeats K and V to the query heads), the attention output, and
+  the output projection's input (3q in a cross-attention, whose K and V come from the context);
+* m f: the MLP tensors of width f, m = 4 for SwiGLU (gate, up, act, product), 2 for GELU (fc1 out, act out);
+* 6 (q + k): Qwen3's RMSNorm on Q and K (float32 input, bf16 projection output);
+* 2h: one byte of dropout mask per element of the two residual branches, for stacks with dropout (the DiT: 0.2);
+* per context token of width c: its bf16 cast for the K and for the V projection, and K and V.
+
+SDPA (flash / memory-efficient) keeps no L x L score matrix; masks, positions and embeddings are not counted (a few
+percent). A stack of n layers over T tokens per sample keeps ``B * T * n * a``; with gradient checkpointing it keeps
+only each layer's input, ``B * T * n * 4h``, plus one layer's full activations while that layer is recomputed
+(the adapter's one block is not checkpointed).
+On the tiny preset the formula gives 72-99 % per stack of what autograd keeps (tests/core/test_summary_memory.py
+counts the saved tensors). Stacks and tokens per sample (w2vla-4b, the defaults of ``--text-tokens`` 80 and
+``--cot-tokens`` 96):
 
 * Qwen3-VL vision tower (GELU MLP): the vision patches of every VLM view (2 views x 256 patches at 224 px);
 * Qwen3-VL text model (SwiGLU): 2 x 64 visual tokens + the prompt, chat template and instruction (``--text-tokens``)
@@ -204,23 +216,34 @@ class Stack:
     tokens: int  # per sample (times `copies`)
     width: int  # h
     q: int  # heads x head_dim
-    k: int  # kv heads x head_dim (K and V each)
+    k: int  # kv heads x head_dim (K and V each, as projected)
     ffn: int  # f
-    mlp_tensors: int  # m: 4 SwiGLU, 2 GELU
+    swiglu: bool = False  # SwiGLU MLP (gate, up, down) instead of GELU (fc1, fc2)
+    rms_norm: bool = False  # RMSNorm as transformers writes it (keeps input and normalized, float32)
+    qk_norm: bool = False  # RMSNorm on Q and K per head (Qwen3)
+    fused_qkv: bool = False  # one qkv projection (one cast of its input) instead of three
     dropout: bool = False
     cross_layers: int = 0  # of `layers`, those that cross-attend to a context instead of self-attending
     ctx_tokens: int = 0
     ctx_width: int = 0
     copies: int = 1  # the DiT's repeated diffusion steps
     grad: bool = True  # False: run without gradients (frozen), keeps nothing
+    checkpointed: bool = True  # --gradient-checkpointing covers it (Qwen3-VL, predictor, DiT; not the adapter)
 
     def per_token(self, cross: bool) -> int:
-        h, mask = self.width, (2 * self.width if self.dropout else 0)
-        kv = 0 if cross else 2 * self.k
-        return RESIDUAL_BYTES * 2 * h + COMPUTE_BYTES * (2 * h + 2 * self.q + kv + self.mlp_tensors * self.ffn) + mask
+        h, q, k, f = self.width, self.q, self.k, self.ffn
+        norms = 2 * (2 if self.rms_norm else 1) * RESIDUAL_BYTES * h
+        mlp_in, mlp_t = (2, 4) if self.swiglu else (1, 2)
+        attn_in = 1 if (cross or self.fused_qkv) else 3
+        attn = (
+            3 if cross else 5
+        ) * q  # Q (K, V at the query heads), the attention output, the output projection's input
+        qk = (RESIDUAL_BYTES + COMPUTE_BYTES) * ((q if cross else q + k) if self.qk_norm else 0)
+        mask = 2 * h if self.dropout else 0
+        return norms + COMPUTE_BYTES * ((attn_in + mlp_in) * h + attn + mlp_t * f) + qk + mask
 
     def per_context_token(self) -> int:
-        return COMPUTE_BYTES * (self.ctx_width + 2 * self.k)
+        return COMPUTE_BYTES * (2 * self.ctx_width + 2 * self.q)  # the context cast for K and for V; K and V
 
     def layer_bytes(self, batch: int, cross: bool) -> int:
         n = batch * self.copies
@@ -232,7 +255,7 @@ class Stack:
             return 0
         n_cross, n_self = self.cross_layers, self.layers - self.cross_layers
         full = n_self * self.layer_bytes(batch, False) + n_cross * self.layer_bytes(batch, True)
-        if not checkpointing:
+        if not (checkpointing and self.checkpointed):
             return full
         inputs = self.layers * batch * self.copies * self.tokens * RESIDUAL_BYTES * self.width
         biggest = max(self.layer_bytes(batch, False) if n_self else 0, self.layer_bytes(batch, True) if n_cross else 0)
@@ -260,7 +283,7 @@ def stacks(cfg: W2VLAConfig, text_tokens: int, cot_tokens: int) -> list[Stack]:
             v.vision_hidden_size,
             v.vision_hidden_size,
             v.vision_intermediate_size,
-            2,
+            fused_qkv=True,
         ),
         Stack(
             "vlm.language_model",
@@ -270,7 +293,9 @@ def stacks(cfg: W2VLAConfig, text_tokens: int, cot_tokens: int) -> list[Stack]:
             v.num_heads * v.head_dim,
             v.num_kv_heads * v.head_dim,
             v.intermediate_size,
-            4,
+            swiglu=True,
+            rms_norm=True,
+            qk_norm=True,
         ),
         Stack(
             "wrist_encoder (frozen, no grad)",
@@ -280,7 +305,7 @@ def stacks(cfg: W2VLAConfig, text_tokens: int, cot_tokens: int) -> list[Stack]:
             we.embed_dim,
             we.embed_dim,
             int(we.mlp_ratio * we.embed_dim),
-            2,
+            fused_qkv=True,
             grad=False,
         ),
         Stack(
@@ -291,7 +316,7 @@ def stacks(cfg: W2VLAConfig, text_tokens: int, cot_tokens: int) -> list[Stack]:
             pr.width,
             pr.width,
             int(pr.mlp_ratio * pr.width),
-            2,
+            fused_qkv=True,
             dropout=pr.dropout > 0,
         ),
         Stack(
@@ -302,11 +327,11 @@ def stacks(cfg: W2VLAConfig, text_tokens: int, cot_tokens: int) -> list[Stack]:
             we.embed_dim,
             we.embed_dim,
             int(ad.mlp_ratio * we.embed_dim),
-            2,
             dropout=ad.dropout > 0,
             cross_layers=ad.num_blocks,
             ctx_tokens=steps * n_wrist,
             ctx_width=we.embed_dim,
+            checkpointed=False,
         ),
         Stack(
             "action_head.dit",
@@ -316,7 +341,6 @@ def stacks(cfg: W2VLAConfig, text_tokens: int, cot_tokens: int) -> list[Stack]:
             ah.width,
             ah.width,
             4 * ah.width,
-            2,
             dropout=ah.dropout > 0,
             cross_layers=(ah.num_layers + 1) // 2,
             ctx_tokens=ctx,

@@ -119,3 +119,53 @@ def test_bad_plan_arguments_exit_2(argv):
     with pytest.raises(SystemExit) as e:
         summary.main(["--preset", "tiny", "--memory", *argv])
     assert e.value.code == 2
+
+
+def test_activation_formula_against_what_autograd_keeps(tiny_model):
+    """Count the tensors autograd saves for the backward (bf16 autocast over float32 masters, as the trainer runs)
+    per stack of the real tiny model, and compare with the estimate for the same token counts."""
+    from w2vla_core.batch import random_batch
+    from w2vla_core.vlm.prompt import ROLE_COT, ROLE_VISUAL
+
+    model, cfg, b = tiny_model, tiny_model.cfg, 4
+    batch = random_batch(cfg, b)
+    prompt = model.prompts.build(batch.instructions, batch.cot)
+    assert bool((prompt.roles == ROLE_COT).sum(1).eq((prompt.roles == ROLE_COT).sum(1)[0]).all())
+    cot = int((prompt.roles == ROLE_COT).sum(1)[0])
+    visual = int((prompt.roles == ROLE_VISUAL).sum(1)[0])
+    text = prompt.input_ids.shape[1] - visual - cfg.vlm.num_latent_tokens - cot
+    mods = {
+        "vlm.visual": model.vlm.qwen.model.visual,
+        "vlm.language_model": model.vlm.qwen.model.language_model,
+        "predictor": model.predictor,
+        "adapter": model.adapter,
+        "action_head.dit": model.action_head.model,
+    }
+    current = ["other"]
+    hooks = []
+    for name, mod in mods.items():
+        hooks.append(mod.register_forward_pre_hook(lambda m, a, name=name: current.append(name)))
+        hooks.append(mod.register_forward_hook(lambda m, a, o: (current.pop(), None)[1]))
+    param_shapes = {tuple(p.shape) for p in model.parameters()}
+    param_ptrs = {p.untyped_storage().data_ptr() for p in model.parameters()}
+    saved: dict[int, tuple[int, str]] = {}
+
+    def pack(t):
+        st = t.untyped_storage()
+        cast_weight = tuple(t.shape) in param_shapes and t.dtype == torch.bfloat16  # autocast's weight copies
+        if st.data_ptr() not in param_ptrs and not cast_weight:
+            saved.setdefault(st.data_ptr(), (st.nbytes(), current[-1]))
+        return t
+
+    model.train()
+    try:
+        with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t), torch.autocast("cpu", dtype=torch.bfloat16):
+            model(batch)
+    finally:
+        for h in hooks:
+            h.remove()
+    measured = {name: sum(n for n, s in saved.values() if s == name) for name in mods}
+    est = summary.activation_bytes(cfg, b, False, text, cot)
+    for name in mods:
+        assert measured[name] > 0, name
+        assert 0.6 < est[name] / measured[name] < 1.25, (name, est[name], measured[name])
