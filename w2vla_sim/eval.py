@@ -31,8 +31,16 @@ simulation waits, in wall time, for the controller's request thread to finish re
   of when to request and which action of a late chunk is current are all on the simulated clock);
 * the first chunk of an episode is waited for at rest (as ``RealtimeController.start(wait=True)`` does on a
   robot): no latency is charged for it;
-* ``--latency-ms X`` charges a fixed ``X`` instead of the measured ``L`` (deterministic experiments, tests);
-  ``--latency-ms 0`` is the idealized zero-latency policy.
+* ``--latency-ms X`` charges a fixed ``X`` instead of the measured ``L`` (deterministic experiments, tests; the
+  controller's first delay estimate is then ``X`` too, not the warm-up round trip); ``--latency-ms 0`` is the
+  idealized zero-latency (lockstep) policy.
+
+**Slowing down.** An 8-action chunk at 80 Hz covers 100 ms: with a round trip near that, a new chunk would arrive
+with almost all its actions past. ``--min-speed S`` (default 0.25) lets the controller play chunks more slowly, at
+the fastest speed one request in flight sustains at the measured delay (and down to ``S`` while a reply is
+overdue); Meta-World's delta actions (``dx, dy, dz``) are scaled by the speed, so the hand follows the same path,
+only later, and are held at 0 when the controller is starved. Slowed ticks are counted (``slowed_ticks``).
+``--min-speed 1`` plays at full speed and holds when starved.
 
 **Wrist history.** Every env step's frame reaches the server, in order: the tick's frame goes with the chunk
 request when the controller takes one there, otherwise as an ``observe_only`` observation (appended to the
@@ -184,6 +192,8 @@ class EvalConfig:
     request_margin_ticks: float = 1.0
     # Fixed number of a chunk's actions run before the next request (never later than the latency allows).
     execution_steps: int | None = None
+    # Lowest playback speed when the delay is longer than a chunk covers at full speed (1.0: never slow down).
+    min_speed: float = 0.25
     # Square render size; None = the served model's larger input size.
     size: int | None = None
     video: str | None = None
@@ -203,6 +213,8 @@ class EvalConfig:
             raise ValueError(f"latency: expected >= 0 s, got {self.latency_s}")
         if self.video_scale < 1:
             raise ValueError(f"video_scale: expected >= 1, got {self.video_scale}")
+        if not 0.0 < self.min_speed <= 1.0:
+            raise ValueError(f"min_speed: expected in (0, 1], got {self.min_speed}")
 
 
 @dataclass
@@ -217,6 +229,8 @@ class EpisodeResult:
     wall_s: float
     latency_ms_p50: float  # wall round trip of this episode's chunk requests
     stale_chunks: int = 0
+    slowed_ticks: int = 0
+    min_speed_played: float = 1.0
     request_errors: int = 0
     duplicates: int = 0
     observe_only: int = 0
@@ -226,7 +240,8 @@ class EpisodeResult:
         tag = "success" if self.success else "FAIL   "
         return (
             f"episode {self.index + 1:>3}/{n} layout {self.seed:>3}: {tag} steps {self.steps:>3}  chunks "
-            f"{self.chunks:>3}  starved {self.starved_ticks} ticks  latency p50 {self.latency_ms_p50:5.1f} ms  "
+            f"{self.chunks:>3}  starved {self.starved_ticks} ticks  slowed {self.slowed_ticks}  "
+            f"latency p50 {self.latency_ms_p50:5.1f} ms  "
             f"wall {self.wall_s:5.1f} s   [{successes}/{self.index + 1} = {successes / (self.index + 1):.0%}]"
         )
 
@@ -345,6 +360,13 @@ def _step_dims(action_names: Sequence[str]) -> list[int]:
     return [i for i, n in enumerate(action_names) if "grip" in n.lower()]
 
 
+def _rate_dims(action_names: Sequence[str]) -> list[int]:
+    """Delta dims (``dx``, ``dy``, ``dz``, ...: a displacement per step) are rates for the controller: scaled by the
+    playback speed when it slows down, and held at 0 (not repeated) while it is starved."""
+    names = {"dx", "dy", "dz", "droll", "dpitch", "dyaw", "drx", "dry", "drz"}
+    return [i for i, n in enumerate(action_names) if n.lower() in names or n.lower().startswith("delta_")]
+
+
 def run_episode(
     env: Any,
     client: Any,
@@ -384,7 +406,10 @@ def run_episode(
         step_dims=_step_dims(spec.action_names),
         execution_steps=cfg.execution_steps,
         request_margin_s=cfg.request_margin_ticks / hz,
-        initial_delay_s=initial_delay_s,
+        # a fixed latency is known: the first estimate is not the machine's warm-up round trip
+        initial_delay_s=initial_delay_s if cfg.latency_s is None else cfg.latency_s,
+        min_speed=cfg.min_speed,
+        rate_dims=_rate_dims(spec.action_names),
         clock=clock,
     )
     ctrl.reset()  # the client's session starts over: step 0, empty wrist history
@@ -437,6 +462,8 @@ def run_episode(
             wall_s=time.perf_counter() - t0,
             latency_ms_p50=_pct(policy.wall_latencies, 50) * 1e3,
             stale_chunks=st.stale_chunks,
+            slowed_ticks=st.slowed_ticks,
+            min_speed_played=st.min_speed_played,
             request_errors=st.request_errors,
             duplicates=feeder.duplicates,
             observe_only=observe_only,
@@ -538,6 +565,9 @@ def evaluate(
         "actions_per_chunk_executed": _r(steps_total / max(1, sum(r.chunks for r in results)), 2),
         "observe_only": sum(r.observe_only for r in results),
         "stale_chunks": sum(r.stale_chunks for r in results),
+        "slowed_ticks": sum(r.slowed_ticks for r in results),
+        "min_speed_played": _r(min((r.min_speed_played for r in results), default=1.0), 3),
+        "min_speed": cfg.min_speed,
         "request_errors": sum(r.request_errors for r in results),
         "control_hz": spec.fps,
         "action_horizon": md.action_horizon,
@@ -619,6 +649,14 @@ def add_eval_arguments(p: argparse.ArgumentParser, episodes: int = 10) -> None:
         default=None,
         help="request after at most this many actions of a chunk (default: as late as safe)",
     )
+    p.add_argument(
+        "--min-speed",
+        type=float,
+        default=0.25,
+        help="lowest playback speed when the delay is longer than a chunk covers at full speed: the remaining "
+        "actions are time-stretched (delta actions scaled) so a chunk lasts until the next is due (default 0.25; "
+        "1 = never slow down, hold when starved)",
+    )
     p.add_argument("--size", type=int, default=None, help="render size (default: the model's input size)")
     p.add_argument("--video", default=None, metavar="PATH", help="save rollouts (main | wrist): .mp4 or .gif")
     p.add_argument("--video-episodes", type=int, default=3, help="episodes in the video (default 3)")
@@ -637,6 +675,7 @@ def config_from_args(a: argparse.Namespace) -> EvalConfig:
         latency_s=None if a.latency_ms is None else a.latency_ms / 1e3,
         request_margin_ticks=a.request_margin_ticks,
         execution_steps=a.execution_steps,
+        min_speed=a.min_speed,
         size=a.size,
         video=a.video,
         video_episodes=a.video_episodes,

@@ -26,13 +26,25 @@ switches at once. The delay estimate that sets d and the request time is a decay
 of recent delays: a spike is honoured at once and forgotten over a few requests (LeRobot's RTC tracker is a
 running max that never forgets).
 
+Slowing down (`min_speed` < 1; default 1, never): when the measured delay is too long for one request in flight to
+keep up at full speed (an 8-action chunk at 80 Hz covers 100 ms; at an 80 ms round trip a new chunk arrives with
+almost all its actions past), the chunks are played more slowly, on a progress clock counted in policy steps of
+playback: at the fastest sustainable speed, `(H - 1) / (2 D - 1 + margin)` (D the delay estimate and the margin
+`request_margin_s`, in policy steps), and slower still, down to `min_speed`, while a reply is overdue and the
+actions left would run out before it. A chunk's action i plays at the progress its observation was taken at plus i,
+so a new chunk goes on from the index the robot's playback covered during its delay (at full speed: the steps of
+the delay). `rate_dims` are dims that command a rate (a displacement per step): they are scaled by the speed, so
+a slowed chunk covers the same path. Stats: `slowed_ticks`, `min_speed_played`, `speed`.
+
 Interpolation is linear per dimension, except `step_dims` (grippers): those hold each action for its whole step
 and switch to the new chunk at once, never ramp. A switch that comes while an earlier one is still blending fades
 from what was being sent (the blend), not from the older chunk alone.
 
 The hold policy: when the current chunk has run out and no newer one has come (starvation: a slow reply, a
 server restart, a network stall), every tick sends the last action sent, unchanged (or `safe_action`, if
-given), and is counted (`starved_ticks`). Control resumes with the first chunk that still has actions ahead: it
+given), and is counted (`starved_ticks`); `rate_dims` are held at 0 (standing still) rather than repeated. With
+`min_speed` < 1 or `rate_dims`, a hold also pauses playback (speed 0), so the next chunk goes on from where the
+robot stopped, not past actions it never executed. Control resumes with the first chunk that still has actions ahead: it
 fades from the held action to the new chunk over `resume_steps` policy steps (in every blend mode; RTC cannot
 guide a chunk onto a held pose), so the robot never jumps. A chunk that arrives with all its actions already past
 is not played (counted in `stale_chunks`); the hold goes on until a fresh one comes.
@@ -147,6 +159,7 @@ class TimedChunk:
         "hz",
         "k0",
         "max_step_change",
+        "p0",
         "request_id",
         "session_recreated",
         "start_step",
@@ -165,6 +178,7 @@ class TimedChunk:
         t_arrival: float = 0.0,
         request_id: str = "",
         session_recreated: bool = False,
+        p0: Optional[float] = None,
     ) -> None:
         a = np.array(actions, dtype=np.float64)  # a private copy: the wire array is read-only
         assert a.ndim == 2 and a.shape[0] >= 1, a.shape  # (H, A)
@@ -176,6 +190,8 @@ class TimedChunk:
         self.hz = float(hz)
         self.horizon = int(a.shape[0])
         self.k0 = int(k0)
+        # Playback position of action 0 (the controller's progress clock, in policy steps; see `at`).
+        self.p0 = float(k0) if p0 is None else float(p0)
         self.start_step = int(start_step)
         self.t_arrival = float(t_arrival)
         self.request_id = request_id
@@ -192,8 +208,12 @@ class TimedChunk:
         return t > self.t_end + 1e-9
 
     def value(self, t: float) -> np.ndarray:
+        """The action at time `t`, played at full speed from `t0`."""
+        return self.at((t - self.t0) * self.hz)
+
+    def at(self, x: float) -> np.ndarray:
+        """The action at fractional index `x` (0 = action 0; the controller's progress clock less `p0`)."""
         # numpy types an array's row as Any: each result is annotated where it is made
-        x = (t - self.t0) * self.hz
         if x <= 0.0:
             first: np.ndarray = self.actions[0].copy()
             return first
@@ -273,8 +293,13 @@ class ControllerStats:
     last_error: str = ""
     # Chunks the server made for a re-created session (server restart or eviction).
     sessions_recreated: int = 0
-    # Chunks that arrived after their own last action was due (used anyway, counted).
+    # Chunks that arrived with all their actions already past: not played (the hold goes on), counted.
     stale_chunks: int = 0
+    # Ticks played below full speed (`min_speed` < 1: the delay exceeded what a chunk covers at full speed).
+    slowed_ticks: int = 0
+    # The lowest playback speed used so far (1.0: never slowed) and the speed of the latest tick.
+    min_speed_played: float = 1.0
+    speed: float = 1.0
     # Duration of policy.act, over the recent window (the first request, often a warm-up, is in first_latency_ms).
     latency_p50_ms: float = float("nan")
     latency_p90_ms: float = float("nan")
@@ -485,6 +510,10 @@ class RealtimeController:
             ((H - 1) / policy_hz) less the delay estimate. After that the controller retries with a new observation.
         resume_steps: after a hold, the fade from the held action to the new chunk, in policy steps (default 2;
             0: switch at once). The longer of this and `crossfade_steps` is used.
+        min_speed: the lowest playback speed (in (0, 1]; default 1: never slow down) when the delay is longer than
+            a chunk covers at full speed (see the module docstring).
+        rate_dims: action dims that are rates (a displacement per step, e.g. delta xyz): scaled by the playback
+            speed, held at 0 while starved.
         clock: where time comes from: a `Clock` (an object with `now()` and `sleep_until(t, stop)`: `WallClock`
             (default), `SimClock` for lockstep simulation) or, as before, a function returning monotonic seconds
             (then `sleep` is the push loop's sleep). `action_at(t)` takes times from this clock.
@@ -517,6 +546,8 @@ class RealtimeController:
         retry_backoff_s: Tuple[float, float] = (0.02, 0.25),
         request_retry_s: Optional[float] = None,
         resume_steps: float = 2.0,
+        min_speed: float = 1.0,
+        rate_dims: Sequence[int] = (),
         stats_window: int = 10000,
         clock: Union[Clock, Callable[[], float], None] = None,
         sleep: Callable[[float], Any] = time.sleep,
@@ -545,6 +576,12 @@ class RealtimeController:
         self._step_mask: Optional[np.ndarray] = None
         self._lin_f = np.empty(0)
         self._lin_any = False
+        if not 0.0 < min_speed <= 1.0:
+            raise ValueError(f"min_speed: expected in (0, 1], got {min_speed}")
+        self.min_speed = float(min_speed)
+        self.rate_dims = tuple(int(d) for d in rate_dims)
+        self._rate_mask = np.zeros(0, dtype=bool)
+        self._rate_any = False
         if self.action_dim > 0:
             self._set_mask(_step_mask(self.action_dim, interpolation, step_dims))
         self.safe_action = safe_action
@@ -580,6 +617,12 @@ class RealtimeController:
 
         # The grid: policy step k is at t_origin + k / policy_hz.
         self._t_origin: Optional[float] = None
+        # The progress clock, in policy steps: (t_anchor, progress at t_anchor, speed since then). A chunk's action i
+        # plays at progress p0 + i, p0 being the progress when its observation was taken. At full speed progress is
+        # (t - t_origin) * policy_hz; the control side moves the anchor only when it changes the speed.
+        self._pc: Tuple[float, float, float] = (0.0, 0.0, 1.0)
+        # The observation time of the request in flight (None: none), for the control side's speed choice.
+        self._inflight_t_obs: Optional[float] = None
         # Request thread side.
         self._latest: Optional[TimedChunk] = None
         self._rtc_ok = False
@@ -605,7 +648,9 @@ class RealtimeController:
             sessions_recreated=0,
             stale_chunks=0,
             overruns=0,
+            slowed_ticks=0,
         )
+        self._min_speed_played = 1.0
         self._last_error = ""
         self._latencies: Deque[float] = deque(maxlen=1000)
         self._first_latency = float("nan")
@@ -627,6 +672,14 @@ class RealtimeController:
         self._step_mask = mask
         self._lin_f = (~mask).astype(np.float64)  # (A,) 1 on linear dims, 0 on step dims
         self._lin_any = bool((~mask).any())
+        a = int(mask.shape[0])
+        rate = np.zeros(a, dtype=bool)
+        for d in self.rate_dims:
+            if not -a <= d < a:
+                raise ValueError(f"rate_dims: dim {d} out of range for action_dim {a}")
+            rate[d] = True
+        self._rate_mask = rate
+        self._rate_any = bool(rate.any())
 
     # ------------------------------------------------------------------------------------------- lifecycle
     def start(self, wait: bool = True, timeout_s: float = 30.0) -> RealtimeController:
@@ -687,6 +740,8 @@ class RealtimeController:
             reset()
         with self._lock:
             self._t_origin = None
+            self._pc = (0.0, 0.0, 1.0)
+            self._inflight_t_obs = None
             self._latest = self._pending = self._cur = None
             self._prev_value = None
             self._switch_t = -math.inf
@@ -730,7 +785,12 @@ class RealtimeController:
             if held is None:
                 raise errors.ServerUnavailableError("no action chunk yet (start() waits for the first one)")
             return held
-        if cur.exhausted(t):
+        paced = self.min_speed < 1.0 or self._rate_any
+        if paced:
+            self._set_speed(t, self._choose_speed(t, cur))
+        if self._exhausted(cur, t):
+            if paced:  # the hold pauses playback: the next chunk goes on from where the robot stopped
+                self._set_speed(t, 0.0)
             if not self._starved:
                 self._starved = True
                 n["starvation_events"] += 1
@@ -739,7 +799,7 @@ class RealtimeController:
             self._last_out = out
             return out
         self._starved = False
-        out = cur.value(t)
+        out = self._value(cur, t)
         if self._in_switch:
             cf_s = self._switch_cf_s
             if t < self._switch_t + cf_s and self._prev_value is not None:
@@ -753,8 +813,62 @@ class RealtimeController:
                     self._cur_jump = jump
             if t >= self._switch_t + cf_s:
                 self._close_switch()
+        speed = self._pc[2]
+        if speed < 1.0:
+            n["slowed_ticks"] += 1
+            if speed < self._min_speed_played:
+                self._min_speed_played = speed
+            if self._rate_any:  # a rate (a delta per step) played slower covers the same path: scaled by the speed
+                out = np.where(self._rate_mask, out * speed, out)
         self._last_out = out
         return out
+
+    # ------------------------------------------------------------------------------------------- the progress clock
+    def _progress(self, t: float) -> float:
+        """Playback position at time `t`, in policy steps (extrapolated at the current speed)."""
+        t_a, p_a, speed = self._pc
+        return p_a + (t - t_a) * self.policy_hz * speed
+
+    def _value(self, chunk: TimedChunk, t: float) -> np.ndarray:
+        return chunk.at(self._progress(t) - chunk.p0)
+
+    def _exhausted(self, chunk: TimedChunk, t: float) -> bool:
+        """All of `chunk`'s actions are past at `t` (its last action, index H - 1, was due before)."""
+        return self._progress(t) - chunk.p0 > chunk.horizon - 1 + 1e-6
+
+    def _value_fn(self, chunk: TimedChunk) -> Callable[[float], np.ndarray]:
+        return lambda t: self._value(chunk, t)
+
+    def planned_speed(self, delay_s: float, horizon: int) -> float:
+        """The fastest playback speed (at most 1, at least `min_speed`) at which chunks of `horizon` actions keep
+        coming in time with one request in flight and a delay of `delay_s`: a chunk arrives with delay * speed of
+        its steps consumed, and must last, from there, until the next one, requested at its arrival, arrives.
+        (H - 1 >= 2 * D * speed - speed + margin * speed, D and the margin in policy steps; the last action covers
+        one step.)"""
+        if self.min_speed >= 1.0:
+            return 1.0
+        need = 2.0 * delay_s * self.policy_hz - 1.0 + self.request_margin_s * self.policy_hz
+        if need <= 0.0:
+            return 1.0
+        return max(self.min_speed, min(1.0, (horizon - 1) / need))
+
+    def _choose_speed(self, t: float, cur: TimedChunk) -> float:
+        """Full speed while the delay allows; slower (time-stretched playback) when the delay is longer than what a
+        chunk covers at full speed, and slower still while a reply is due and the actions left would run out
+        before it (never below `min_speed`; when even that is not enough the hold policy takes over)."""
+        est = self.delays.estimate()
+        speed = self.planned_speed(est, cur.horizon)
+        t_in = self._inflight_t_obs
+        if t_in is not None and cur is self._latest:
+            rem = cur.horizon - 1 - (self._progress(t) - cur.p0)  # steps left in the chunk
+            due = (t_in + est - t) * self.policy_hz  # steps of time until the reply is due
+            if rem > 0.0:
+                speed = min(speed, rem / due) if due > 0.0 else self.min_speed
+        return max(self.min_speed, min(1.0, speed))
+
+    def _set_speed(self, t: float, speed: float) -> None:
+        if speed != self._pc[2]:
+            self._pc = (t, self._progress(t), speed)
 
     def _close_switch(self) -> None:
         self._in_switch = False
@@ -778,11 +892,13 @@ class RealtimeController:
             return safe
         if self._last_out is not None:
             sent: np.ndarray = self._last_out.copy()
-            return sent
-        if cur is None:
+        elif cur is None:
             return None
-        last: np.ndarray = cur.actions[-1].copy()
-        return last
+        else:
+            sent = cur.actions[-1].copy()
+        if self._rate_any:  # a rate held unchanged would keep moving: it holds still instead
+            sent[self._rate_mask] = 0.0
+        return sent
 
     def _switch(self, new: TimedChunk, t: float) -> None:
         with self._lock:
@@ -808,11 +924,11 @@ class RealtimeController:
             cf_s = max(self.crossfade_steps, self.resume_steps) / self.policy_hz
         elif self._prev_value is not None and t < self._switch_t + self._switch_cf_s:
             # a switch inside an open blend: fade from the blend being sent, not from the older chunk alone
-            old_value = _blended(old.value, self._prev_value, self._switch_t, self._switch_cf_s, self._lin_f)
+            old_value = _blended(self._value_fn(old), self._prev_value, self._switch_t, self._switch_cf_s, self._lin_f)
         else:
-            old_value = old.value
+            old_value = self._value_fn(old)
         if self._lin_any:
-            gap = float(np.max(np.abs((new.value(t) - old_value(t)) * self._lin_f)))
+            gap = float(np.max(np.abs((self._value(new, t) - old_value(t)) * self._lin_f)))
             self._gaps.append(gap)
             if gap > self._max_gap:
                 self._max_gap = gap
@@ -867,23 +983,28 @@ class RealtimeController:
             stop.set()
 
     # ------------------------------------------------------------------------------------------- the request thread
-    def _grid_t(self, k: int) -> float:
-        assert self._t_origin is not None
-        return self._t_origin + k / self.policy_hz
+    def _time_of(self, p: float) -> float:
+        """When the progress clock reaches `p` at its current speed."""
+        t_a, p_a, speed = self._pc
+        if speed <= 0.0:  # paused (a hold): as soon as possible
+            return -math.inf
+        return t_a + (p - p_a) / (self.policy_hz * speed)
 
-    def _plan(self, latest: TimedChunk) -> Tuple[int, int]:
-        """(grid step of the next observation, d in policy steps) from the latest chunk and the delay estimate."""
+    def _plan(self, latest: TimedChunk) -> Tuple[float, int]:
+        """(time of the next observation, d in policy steps) from the latest chunk and the delay estimate.
+
+        Everything is counted in policy steps of playback (at full speed, steps of the grid): the delay
+        consumes est * speed of them, and the next chunk must arrive, and its crossfade end, by the last action of
+        this one."""
         est = self.delays.estimate()
-        d = int(math.ceil(est * self.policy_hz - 1e-9))
-        d_f = (est + self.request_margin_s) * self.policy_hz
-        # The next chunk must arrive, and its crossfade end, by the last action of this one.
-        s_safe = int(math.floor((latest.horizon - 1) - d_f - self.crossfade_steps + 1e-9))  # float noise: not a step
+        speed = self.planned_speed(est, latest.horizon)
+        d = int(math.ceil(est * self.policy_hz * speed - 1e-9))
+        d_f = (est + self.request_margin_s) * self.policy_hz * speed
+        cf = self.crossfade_steps * speed
+        s_safe = int(math.floor((latest.horizon - 1) - d_f - cf + 1e-9))  # float noise: not a step
         s = s_safe if self.execution_steps is None else min(int(self.execution_steps), s_safe)
         s = max(s, self.min_execution_steps)
-        assert self._t_origin is not None
-        now_k = (self.clock() - self._t_origin) * self.policy_hz
-        k = max(latest.k0 + s, int(math.ceil(now_k - 1e-9)))  # never a step already past
-        return k, d
+        return max(self._time_of(latest.p0 + s), self.clock()), d  # never a time already past
 
     def _take_observation(self, stop: threading.Event) -> Union[None, Mapping[str, Any], Observation]:
         if self.get_observation is not None:
@@ -901,28 +1022,29 @@ class RealtimeController:
         while not stop.is_set():
             prev = self._latest
             d = 0
+            t_plan = 0.0
             if prev is None:
-                k = 0
                 self._t_origin = self.clock()  # the grid starts at the first observation
+                self._pc = (self._t_origin, 0.0, 1.0)
             else:
-                k, d = self._plan(prev)
-                if self._clock.sleep_until(self._grid_t(k), stop):
+                t_plan, d = self._plan(prev)
+                if self._clock.sleep_until(t_plan, stop):
                     return
             try:
-                # The chunk is placed at the time the observation was really taken (the thread may wake late),
-                # k is its grid step (RTC's s is counted on the grid).
+                # The chunk is placed where the observation was really taken (the thread may wake late): its action
+                # 0 at the progress of that time; RTC's s is the previous chunk's actions played by then, rounded.
                 t_obs = self.clock()
+                p_obs = 0.0
                 if prev is not None:
-                    late = t_obs - self._grid_t(k)
+                    late = t_obs - t_plan
                     if late > self._max_wake_late:
                         self._max_wake_late = late
-                    assert self._t_origin is not None
-                    k = max(k, int(round((t_obs - self._t_origin) * self.policy_hz)))
+                    p_obs = self._progress(t_obs)
                 obs = self._take_observation(stop)
                 if stop.is_set():
                     return
                 if self.blend == "rtc" and prev is not None and self._rtc_ok:
-                    s = k - prev.k0
+                    s = int(round(p_obs - prev.p0))
                     if 0 < s < prev.horizon:
                         obs = self._with_rtc(
                             # None only from a get_observation that returned nothing: the codec refuses it
@@ -938,13 +1060,19 @@ class RealtimeController:
                         )
                 t_send = self.clock()
                 budget = self._retry_budget() if self._pass_retry else None
-                chunk = (
-                    self.policy.act(obs) if budget is None else self._act_with_retry(obs, reconnect_timeout_s=budget)
-                )
+                self._inflight_t_obs = t_obs
+                try:
+                    chunk = (
+                        self.policy.act(obs)
+                        if budget is None
+                        else self._act_with_retry(obs, reconnect_timeout_s=budget)
+                    )
+                finally:
+                    self._inflight_t_obs = None
                 t_recv = self.clock()
                 if stop.is_set():
                     return
-                timed = self._accept(chunk, k, t_obs, t_recv)
+                timed = self._accept(chunk, p_obs, t_obs, t_recv)
             except Exception as e:  # never kills the thread: the control side holds, this side retries
                 if stop.is_set():
                     return
@@ -986,7 +1114,7 @@ class RealtimeController:
                     "requests succeed again after %d failure(s) in %.2f s; %s",
                     failures,
                     time.monotonic() - failing_since,
-                    "the chunk is stale, holding until a fresh one" if timed.exhausted(t_recv) else "resuming",
+                    "the chunk is stale, holding until a fresh one" if self._exhausted(timed, t_recv) else "resuming",
                 )
                 failures = 0
             latency = t_recv - t_send
@@ -995,13 +1123,14 @@ class RealtimeController:
             else:
                 self._latencies.append(latency)
                 # A delay longer than a chunk (an outage the policy retried through) cannot be planned around: it
-                # counts as one chunk's length, so it does not hold the estimate far above the link for many requests.
-                self.delays.add(min(t_recv - t_obs, (timed.horizon - 1) / self.policy_hz))
+                # counts as one chunk's length (at the lowest speed), so it does not hold the estimate far above the
+                # link for many requests.
+                self.delays.add(min(t_recv - t_obs, (timed.horizon - 1) / (self.policy_hz * self.min_speed)))
             self._n["chunks_received"] += 1
             self._rtc_ok = True
             with self._lock:
                 self._latest = timed
-                if not timed.exhausted(t_recv) or self._cur is None:  # a stale chunk is not played: hold on
+                if not self._exhausted(timed, t_recv) or self._cur is None:  # a stale chunk is not played: hold on
                     self._pending = timed
             self._first_chunk.set()
             self._log_starvation()
@@ -1015,7 +1144,7 @@ class RealtimeController:
         h = latest.horizon if latest is not None else int(self.metadata.action_horizon)
         if h <= 1:
             return None
-        return max(0.0, (h - 1) / self.policy_hz - self.delays.estimate())
+        return max(0.0, (h - 1) / (self.policy_hz * max(self._pc[2], self.min_speed)) - self.delays.estimate())
 
     def _log_starvation(self) -> None:
         """Logging happens here, on the request thread: a log handler's I/O must never stall the control loop."""
@@ -1037,7 +1166,7 @@ class RealtimeController:
             obs = codec.observation_from_dict(obs)
         return replace(obs, rtc=rtc)
 
-    def _accept(self, chunk: ActionChunk, k: int, t_obs: float, t_recv: float) -> TimedChunk:
+    def _accept(self, chunk: ActionChunk, p_obs: float, t_obs: float, t_recv: float) -> TimedChunk:
         a = np.asarray(chunk.actions)
         if a.ndim != 2 or a.shape[0] < 1:
             raise errors.InferenceError(f"actions: expected a (H, A) chunk, got shape {a.shape}")
@@ -1054,11 +1183,12 @@ class RealtimeController:
             t_obs,
             self.policy_hz,
             self._step_mask,
-            k0=k,
+            k0=int(round(p_obs)),
             start_step=chunk.start_step,
             t_arrival=t_recv,
             request_id=chunk.request_id,
             session_recreated=chunk.session_recreated,
+            p0=p_obs,
         )
         if chunk.session_recreated:
             self._n["sessions_recreated"] += 1
@@ -1067,7 +1197,7 @@ class RealtimeController:
                 chunk.session_id or "?",
                 chunk.start_step,
             )
-        if timed.exhausted(t_recv):
+        if self._exhausted(timed, t_recv):
             self._n["stale_chunks"] += 1
         if timed.max_step_change > self._max_intra:
             self._max_intra = timed.max_step_change
@@ -1099,6 +1229,8 @@ class RealtimeController:
             tick_jitter_p99_ms=_pct(jit, 99),
             tick_jitter_max_ms=float(np.max(jit)) if n else float("nan"),
             max_tick_compute_ms=self._max_compute * 1e3,
+            min_speed_played=self._min_speed_played,
+            speed=self._pc[2],
         )
 
     @property

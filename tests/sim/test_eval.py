@@ -47,6 +47,9 @@ SUMMARY_KEYS = {
     "success_ci95",
     "latency",
     "blend",
+    "stale_chunks",
+    "slowed_ticks",
+    "min_speed",
 }
 
 
@@ -80,6 +83,20 @@ def test_eval_layouts_are_not_demonstration_layouts():
         assert len(set(fresh)) == 20 and not set(fresh) & train
     finally:
         env.close()
+
+
+def test_delta_actions_are_rates_and_min_speed_reaches_the_config():
+    """Meta-World's dx, dy, dz are displacements per step: the controller scales them when it slows down and holds
+    them at 0 when starved; the gripper is not one. --min-speed (default 0.25) reaches EvalConfig and is checked."""
+    from w2vla_sim.metaworld_env import ACTION_NAMES
+
+    assert ev._rate_dims(ACTION_NAMES) == [0, 1, 2]
+    assert ev._rate_dims(("left_waist", "dummy", "gripper")) == []
+    p = ev.build_parser()
+    assert ev.config_from_args(p.parse_args([])).min_speed == 0.25
+    assert ev.config_from_args(p.parse_args(["--min-speed", "1"])).min_speed == 1.0
+    with pytest.raises(ValueError, match="min_speed"):
+        ev.EvalConfig(min_speed=0.0)
 
 
 def test_wilson_interval():
