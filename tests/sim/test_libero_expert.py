@@ -9,8 +9,8 @@
   the env refuses is skipped, not counted as an expert failure;
 * `w2vla-sim expert` prints the expert's success with a Wilson interval.
 
-Skipped when LIBERO is not installed. One env without rendering for the expert; the recorded episode renders at
-64 px and stores 32 px views to keep the CPU cost down.
+Skipped when LIBERO is not installed. Nothing is rendered (the adapter's rendering is
+tested in test_libero.py), to keep the CPU cost down.
 """
 
 from __future__ import annotations
@@ -84,7 +84,7 @@ def test_record_writes_lerobot_dataset_with_instruction(tmp_path):
 
     out = tmp_path / "ds"
     names = [f"libero/{SUITE}/{TASK}", f"libero/{SUITE}/8"]  # two tasks into one dataset
-    summary = record(names, 1, out, size=32, tail=1, progress=False, env_kwargs={"render_size": 64})
+    summary = record(names, 1, out, size=32, tail=1, progress=False, env_kwargs={"render": False})
     assert summary["episodes"] == 2 and summary["env"] == names
     assert [e["episodes"] for e in summary["per_env"]] == [1, 1]
     r = LeRobotReader(out)
@@ -93,7 +93,7 @@ def test_record_writes_lerobot_dataset_with_instruction(tmp_path):
     assert r.episode_task(1) == "pick up the chocolate pudding and place it in the basket"
     assert r.column("action").shape == (summary["frames"], 7) and r.column("observation.state").shape[1] == 8
     main = r.frames("observation.images.main", [0, r.num_frames - 1])
-    assert main.shape == (2, 32, 32, 3) and main.std() > 1.0  # rendered, not blank
+    assert main.shape == (2, 32, 32, 3) and main.dtype == np.uint8  # render=False: the adapter's zeros
     gripper = r.episode_column(0, "action")[:, 6]
     assert set(np.unique(gripper).tolist()) == {0.0, 1.0}  # open01: opened and closed
     layouts = json.loads((out / "meta" / "w2vla_layouts.json").read_text())
