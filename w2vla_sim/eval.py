@@ -45,7 +45,9 @@ only later, and are held at 0 when the controller is starved. Slowed ticks are c
 **Wrist history.** Every env step's frame reaches the server, in order: the tick's frame goes with the chunk
 request when the controller takes one there, otherwise as an ``observe_only`` observation (appended to the
 session's wrist history, no inference), so the server's history has the training frame spacing (the dataset's
-fps and ``history_stride``) although chunks are requested only every few steps.
+fps and ``history_stride``) although chunks are requested only every few steps. ``--history-pace playback``
+sends one frame per policy step of *playback* instead (while slowed to half speed, every other env step's frame is
+left out, counted in ``frames_skipped``), so the motion between history frames is that of the training data.
 
 **Rates.** ``actions_per_s`` is the action *generation* rate seen through the client: ``action_horizon / median
 chunk round trip`` (wall clock). ``control_hz`` is the rate actions are applied at; ``sim_speed`` is simulated
@@ -79,6 +81,7 @@ log = logging.getLogger("w2vla_sim.eval")
 DEFAULT_ENV = "metaworld/pick-place-v3"
 DEFAULT_MAX_STEPS = 500
 BLENDS = ("crossfade", "rtc", "none")
+HISTORY_PACES = ("playback", "ticks")
 
 
 # ----------------------------------------------------------------------------------------------- layouts
@@ -194,6 +197,9 @@ class EvalConfig:
     execution_steps: int | None = None
     # Lowest playback speed when the delay is longer than a chunk covers at full speed (1.0: never slow down).
     min_speed: float = 0.25
+    # Wrist history frames: "ticks" sends every env step's frame; "playback" one per policy step of playback (every
+    # tick at full speed, every other one at half speed: the motion between frames is the training data's).
+    history_pace: str = "ticks"
     # Square render size; None = the served model's larger input size.
     size: int | None = None
     video: str | None = None
@@ -215,6 +221,8 @@ class EvalConfig:
             raise ValueError(f"video_scale: expected >= 1, got {self.video_scale}")
         if not 0.0 < self.min_speed <= 1.0:
             raise ValueError(f"min_speed: expected in (0, 1], got {self.min_speed}")
+        if self.history_pace not in HISTORY_PACES:
+            raise ValueError(f"history_pace: expected one of {HISTORY_PACES}, got {self.history_pace!r}")
 
 
 @dataclass
@@ -234,6 +242,8 @@ class EpisodeResult:
     request_errors: int = 0
     duplicates: int = 0
     observe_only: int = 0
+    # env steps whose frame was not sent (history_pace "playback" while slowed down)
+    frames_skipped: int = 0
     frames_sent: int = -1  # observations the session accepted (the client's step counter at the end)
 
     def line(self, n: int, successes: int) -> str:
@@ -416,7 +426,8 @@ def run_episode(
     sd = int(md.state_dim)
     obs = _for_model(env.reset(seed), sd)
     feeder.publish(0, obs)
-    success, steps, observe_only = False, 0, 0
+    success, steps, observe_only, skipped = False, 0, 0, 0
+    last_p = -math.inf  # playback position of the last frame sent
     try:
         ctrl.start(wait=False)
         if not ctrl.wait_for_first_chunk(cfg.first_chunk_timeout_s):
@@ -430,9 +441,15 @@ def run_episode(
             if i > 0:
                 feeder.publish(i, obs)
                 clock.advance(1)  # tick i: the request thread takes this frame if a request is due now
-            if i not in feeder.claimed:
+            p = ctrl.progress(clock.now())
+            if i in feeder.claimed:
+                last_p = p
+            elif cfg.history_pace == "ticks" or p - last_p >= 1.0 - 1e-6:
                 client.act(_observation(obs, spec.prompt, observe_only=True))
                 observe_only += 1
+                last_p = p
+            else:
+                skipped += 1
             action = ctrl.action_at(clock.now())
             if video is not None:
                 video.add(obs["images"])
@@ -467,6 +484,7 @@ def run_episode(
             request_errors=st.request_errors,
             duplicates=feeder.duplicates,
             observe_only=observe_only,
+            frames_skipped=skipped,
             frames_sent=int(getattr(client, "step", -1)),
         ),
         policy.wall_latencies,
@@ -564,6 +582,8 @@ def evaluate(
         "chunks": sum(r.chunks for r in results),
         "actions_per_chunk_executed": _r(steps_total / max(1, sum(r.chunks for r in results)), 2),
         "observe_only": sum(r.observe_only for r in results),
+        "frames_skipped": sum(r.frames_skipped for r in results),
+        "history_pace": cfg.history_pace,
         "stale_chunks": sum(r.stale_chunks for r in results),
         "slowed_ticks": sum(r.slowed_ticks for r in results),
         "min_speed_played": _r(min((r.min_speed_played for r in results), default=1.0), 3),
@@ -657,6 +677,13 @@ def add_eval_arguments(p: argparse.ArgumentParser, episodes: int = 10) -> None:
         "actions are time-stretched (delta actions scaled) so a chunk lasts until the next is due (default 0.25; "
         "1 = never slow down, hold when starved)",
     )
+    p.add_argument(
+        "--history-pace",
+        choices=HISTORY_PACES,
+        default="ticks",
+        help="wrist history frames: one per env step (ticks, default) or one per policy step of playback "
+        "(playback: while slowed down some env steps' frames are not sent)",
+    )
     p.add_argument("--size", type=int, default=None, help="render size (default: the model's input size)")
     p.add_argument("--video", default=None, metavar="PATH", help="save rollouts (main | wrist): .mp4 or .gif")
     p.add_argument("--video-episodes", type=int, default=3, help="episodes in the video (default 3)")
@@ -676,6 +703,7 @@ def config_from_args(a: argparse.Namespace) -> EvalConfig:
         request_margin_ticks=a.request_margin_ticks,
         execution_steps=a.execution_steps,
         min_speed=a.min_speed,
+        history_pace=a.history_pace,
         size=a.size,
         video=a.video,
         video_episodes=a.video_episodes,

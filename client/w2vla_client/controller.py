@@ -824,6 +824,11 @@ class RealtimeController:
         return out
 
     # ------------------------------------------------------------------------------------------- the progress clock
+    def progress(self, t: Optional[float] = None) -> float:
+        """Playback position at time `t` (default now), in policy steps since the first observation of the run:
+        `(t - t0) * policy_hz` at full speed, less when slowed down or held."""
+        return self._progress(self.clock() if t is None else t)
+
     def _progress(self, t: float) -> float:
         """Playback position at time `t`, in policy steps (extrapolated at the current speed)."""
         t_a, p_a, speed = self._pc

@@ -50,6 +50,8 @@ SUMMARY_KEYS = {
     "stale_chunks",
     "slowed_ticks",
     "min_speed",
+    "frames_skipped",
+    "history_pace",
 }
 
 
@@ -174,13 +176,14 @@ def test_every_frame_reaches_the_server_once_in_order(server):
         with W2VLAClient(server.grpc_address, timeout_s=30.0) as client:
             client.connect()
             res, lats, server_ms = ev.run_episode(env, client, seed=5, cfg=cfg)
-            # steps 0 .. steps-1, each exactly once (the server rejects a step out of order)
-            assert client.step == res.frames_sent == res.steps
+            # steps 0 .. steps-1, each at most once and in order (the server rejects a step out of order); a frame
+            # is left out only while playback is slowed down (history_pace "playback")
+            assert client.step == res.frames_sent == res.steps - res.frames_skipped
     finally:
         env.close()
     # every request took one tick's frame (a reply still in flight when the episode ended is not a chunk received)
     assert res.duplicates == 0 and len(lats) >= 2 and len(lats) - 1 <= res.chunks <= len(lats)
-    assert res.observe_only == res.steps - len(lats)
+    assert res.observe_only == res.steps - len(lats) - res.frames_skipped
     assert len(server_ms) == len(lats) and all(m > 0 for m in server_ms)
 
 
