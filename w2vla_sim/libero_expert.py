@@ -9,15 +9,16 @@ successes / episodes with a 95 % Wilson interval, mean steps to success; one JSO
 For demonstrations only: the policy being trained never sees what this expert reads. It solves tasks whose BDDL
 goal is one ``(In <object> <container>_contain_region)`` or ``(On <object> <target>)`` with an object that a
 top-down grasp holds; :data:`SUPPORTED_TASKS` lists the tasks it was measured on (success rates in
-docs/results.md). Other tasks raise ``ValueError`` at construction.
+docs/results.md). A task with any other goal raises ``ValueError`` at construction; other In/On tasks get an
+expert that was not measured (``w2vla-sim expert`` measures it).
 
 Waypoints (world frame, robot0_eef_pos = the grip site between the finger pads), each a proportional step of
 the OSC_POSE delta action toward the waypoint, clipped to [-1, 1] (1.0 moves the hand about 0.9 cm per 20 Hz
 step in this controller); the hand keeps its start orientation (pointing down, fingers closing along world y):
 
-1. ``approach``: above the object (its collision-geometry box, tracked every step), gripper open;
-   The grasp point is the object's box centre, shifted along y (the fingers' axis, at most ``max_grasp_shift``
-   and never past the object's edge) when that keeps the open fingers clear of a neighbouring object;
+1. ``approach``: above the object (its collision-geometry box, tracked every step), gripper open. The grasp
+   point is the object's box centre, shifted along y (the fingers' axis, at most ``max_grasp_shift`` and never
+   past the object's edge) when that keeps the open fingers clear of a neighbouring object;
 2. ``descend``: down to the grasp height (``grasp_depth`` below the object's top, at least ``min_clearance``
    above its bottom);
 3. ``close``: gripper closed for ``close_steps`` steps at the grasp point;
