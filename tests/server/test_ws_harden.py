@@ -191,3 +191,19 @@ def test_arrays_from_lists_converts_numbers_only():
     assert isinstance(out["examples"][0]["image"], np.ndarray) and out["examples"][0]["image"].shape == (1, 1, 3)
     frame = unpack_frame(msgpack.packb({"x": [[1, 2], [3, 4]], "s": "y"}))  # what a worker runs: decode + convert
     assert isinstance(frame["x"], np.ndarray) and frame["x"].tolist() == [[1, 2], [3, 4]] and frame["s"] == "y"
+
+
+def test_parse_workers_run_below_the_servers_cpu_priority():
+    """A big body is parsed with the CPU inference leaves over: the worker runs WORKER_NICENESS lower."""
+    import os
+
+    from w2vla_server.transports.offload import WORKER_NICENESS, ParseWorkers
+
+    workers = ParseWorkers(1, "json:loads")
+    try:
+        assert workers.call('{"a": [1, 2]}') == {"a": [1, 2]}
+        (child,) = workers._children
+        mine = os.getpriority(os.PRIO_PROCESS, 0)
+        assert os.getpriority(os.PRIO_PROCESS, child.pid) == min(19, mine + WORKER_NICENESS)
+    finally:
+        workers.close()

@@ -13,7 +13,8 @@ exception in the child is our fault and raises RuntimeError with the child's tra
 first use (`python -c`, not `multiprocessing`, whose spawn start re-imports the parent's `__main__`, which
 re-runs a script that starts a server without an `if __name__ == "__main__":` guard), talk over their stdin and
 stdout (length-prefixed pickles; only the server writes to them), and a child that dies is replaced on the next
-call (the call it was serving fails).
+call (the call it was serving fails). Children run at a lower CPU priority (`WORKER_NICENESS` above the server's): a
+peer's big body is parsed with the CPU inference leaves over, so it cannot take a core from the robots' requests.
 """
 
 from __future__ import annotations
@@ -32,6 +33,9 @@ from concurrent.futures import ThreadPoolExecutor
 from typing import IO, Any
 
 from w2vla_client import errors
+
+# How much lower the parse workers' CPU priority is than the server's (os.nice increment).
+WORKER_NICENESS = 10
 
 
 class ParseWorkers:
@@ -138,6 +142,8 @@ def worker_main(target: str) -> None:
     stdin closes. Its stdout is the channel, so fd 1 is pointed at stderr (a stray print cannot corrupt it)."""
     import traceback
 
+    with contextlib.suppress(OSError):
+        os.nice(WORKER_NICENESS)
     fn = _resolve(target)
     inp = os.fdopen(os.dup(0), "rb")
     out = os.fdopen(os.dup(1), "wb")
@@ -156,4 +162,4 @@ def worker_main(target: str) -> None:
         send_frame(out, pickle.dumps(answer, protocol=5))
 
 
-__all__ = ["ParseWorkers", "recv_frame", "send_frame", "worker_main"]
+__all__ = ["WORKER_NICENESS", "ParseWorkers", "recv_frame", "send_frame", "worker_main"]
