@@ -79,9 +79,11 @@ def test_https_with_a_self_signed_certificate(cert):
         ):
             unverified.metadata  # noqa: B018
         status = None
-        with httpx.Client(base_url=f"http://127.0.0.1:{h.port}", trust_env=False, timeout=5) as c:
-            with contextlib.suppress(httpx.HTTPError):  # plaintext to a TLS port: a 400 or a dropped connection
-                status = c.get("/healthz").status_code
+        with (
+            httpx.Client(base_url=f"http://127.0.0.1:{h.port}", trust_env=False, timeout=5) as c,
+            contextlib.suppress(httpx.HTTPError),  # plaintext to a TLS port: a 400 or a dropped connection
+        ):
+            status = c.get("/healthz").status_code
         assert status != 200
     finally:
         h.stop(2)

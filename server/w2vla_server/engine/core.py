@@ -68,14 +68,14 @@ from w2vla_client.errors import (
     W2VLAError,
 )
 from w2vla_client.types import ActionChunk, Metadata, Observation, RTCRequest, Session, StageTimings
+from w2vla_core.action_head import rtc as rtc_lib
+from w2vla_core.action_head.rtc import Guide
 from w2vla_core.batch import Batch
 from w2vla_core.checkpoint import LoadedCheckpoint
 from w2vla_core.data.normalization import Normalizer
 from w2vla_server.config import ServerConfig
-from w2vla_core.action_head import rtc as rtc_lib
 from w2vla_server.engine.api import new_request_id
 from w2vla_server.engine.preprocess import Prepared, Preprocessor
-from w2vla_core.action_head.rtc import Guide
 from w2vla_server.engine.sessions import SessionStore
 
 logger = logging.getLogger(__name__)
