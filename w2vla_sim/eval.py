@@ -60,6 +60,7 @@ mp4 (PyAV) or, for a ``.gif`` path, as a GIF (Pillow); each episode ends on a gr
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import math
@@ -207,6 +208,10 @@ class EvalConfig:
     video_scale: int = 4
     # Wall seconds the loop waits for the first chunk of an episode.
     first_chunk_timeout_s: float = 60.0
+    # JSON lines file: one line naming the run, then one per finished episode (written as each one ends).
+    results: str | None = None
+    # Continue the run in `results`: episodes already there are not run again (the run must be the same one).
+    resume: bool = False
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
@@ -217,6 +222,8 @@ class EvalConfig:
             raise ValueError(f"blend: expected one of {BLENDS}, got {self.blend!r}")
         if self.latency_s is not None and self.latency_s < 0:
             raise ValueError(f"latency: expected >= 0 s, got {self.latency_s}")
+        if self.resume and not self.results:
+            raise ValueError("resume: needs results (--results PATH), the file the run continues")
         if self.video_scale < 1:
             raise ValueError(f"video_scale: expected >= 1, got {self.video_scale}")
         if not 0.0 < self.min_speed <= 1.0:
@@ -527,6 +534,19 @@ def evaluate(
         )
     if md.action_dim != spec.action_dim:
         raise ValueError(f"the served model's action_dim is {md.action_dim}, {cfg.env} takes {spec.action_dim}")
+    run_id = {
+        "env": cfg.env,
+        "model_id": md.model_id,
+        "action_horizon": int(md.action_horizon),
+        "blend": cfg.blend,
+        "latency_s": cfg.latency_s,
+        "max_steps": cfg.max_steps,
+        "min_speed": cfg.min_speed,
+        "history_pace": cfg.history_pace,
+        "execution_steps": cfg.execution_steps,
+        "image_size": size,
+    }
+    done, out = _open_results(cfg, run_id)
     video = VideoWriter(cfg.video, spec.fps, cfg.video_scale) if cfg.video else None
     results: list[EpisodeResult] = []
     wall_lat: list[float] = []
@@ -539,12 +559,20 @@ def evaluate(
                 f"{seeds[0]}..{seeds[-1]} ({len(exclude)} recorded layouts excluded), model "
                 f"{md.model_id or '?'} (horizon {md.action_horizon}), blend {cfg.blend}, latency "
                 f"{'measured' if cfg.latency_s is None else f'{cfg.latency_s * 1e3:g} ms fixed'}; "
-                f"warm round trip {est * 1e3:.1f} ms"
+                f"warm round trip {est * 1e3:.1f} ms" + (f"; {len(done)} episodes from {cfg.results}" if done else "")
             )
         successes = 0
         for i, seed in enumerate(seeds):
-            vid = video if (video is not None and i < cfg.video_episodes) else None
-            res, lats, srv = run_episode(env, client, seed, cfg, i, initial_delay_s=est, video=vid)
+            if seed in done:
+                res, lats, srv = done[seed]
+                res = dataclasses.replace(res, index=i)
+            else:
+                vid = video if (video is not None and i < cfg.video_episodes) else None
+                res, lats, srv = run_episode(env, client, seed, cfg, i, initial_delay_s=est, video=vid)
+                if out is not None:
+                    rec = {"seed": seed, "result": dataclasses.asdict(res), "latencies_s": lats, "server_ms": srv}
+                    out.write(json.dumps(rec) + "\n")
+                    out.flush()
             results.append(res)
             wall_lat += lats[1:]  # the first request of each episode is waited for at rest; kept out of the rate
             server_ms += srv[1:]
@@ -552,6 +580,8 @@ def evaluate(
             if print_fn:
                 print_fn(res.line(cfg.episodes, successes))
     finally:
+        if out is not None:
+            out.close()
         if video is not None:
             video.close()
         if own_env:
@@ -604,8 +634,46 @@ def evaluate(
         "excluded_layouts": len(exclude),
         "failed_seeds": [r.seed for r in results if not r.success],
         "video": cfg.video,
+        "results": cfg.results,
+        "episodes_resumed": sum(1 for sd in seeds if sd in done),
     }
     return summary
+
+
+def _open_results(
+    cfg: EvalConfig, run_id: dict[str, Any]
+) -> tuple[dict[int, tuple[EpisodeResult, list[float], list[float]]], Any]:
+    """The episodes already in ``cfg.results`` (with ``resume``) by layout seed, and the file to append to."""
+    if not cfg.results:
+        return {}, None
+    path = Path(cfg.results)
+    done: dict[int, tuple[EpisodeResult, list[float], list[float]]] = {}
+    if path.exists() and path.stat().st_size:
+        if not cfg.resume:
+            raise ValueError(f"results: {path} already holds a run; pass --resume to continue it, or another path")
+        lines = path.read_text().splitlines()
+        try:
+            head = json.loads(lines[0])["run"]
+        except (ValueError, KeyError, TypeError):
+            raise ValueError(f"results: {path} is not a w2vla-eval results file (no run line)") from None
+        if head != run_id:
+            diff = sorted(k for k in set(head) | set(run_id) if head.get(k) != run_id.get(k))
+            raise ValueError(f"--resume {path}: that run differs from this one in {diff}; use another --results path")
+        for line in lines[1:]:
+            try:
+                rec = json.loads(line)
+            except ValueError:
+                continue  # the line an interrupted run was writing
+            done[int(rec["seed"])] = (EpisodeResult(**rec["result"]), rec["latencies_s"], rec["server_ms"])
+        out = path.open("a")
+        if lines[-1] and not path.read_text().endswith("\n"):
+            out.write("\n")
+        return done, out
+    path.parent.mkdir(parents=True, exist_ok=True)
+    out = path.open("w")
+    out.write(json.dumps({"run": run_id}) + "\n")
+    out.flush()
+    return done, out
 
 
 def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -687,6 +755,13 @@ def add_eval_arguments(p: argparse.ArgumentParser, episodes: int = 10) -> None:
     p.add_argument("--size", type=int, default=None, help="render size (default: the model's input size)")
     p.add_argument("--video", default=None, metavar="PATH", help="save rollouts (main | wrist): .mp4 or .gif")
     p.add_argument("--video-episodes", type=int, default=3, help="episodes in the video (default 3)")
+    p.add_argument(
+        "--results",
+        default=None,
+        metavar="PATH",
+        help="JSON lines: the run, then one line per episode as it ends (an interrupted run can be resumed)",
+    )
+    p.add_argument("--resume", action="store_true", help="continue the run in --results (finished episodes are kept)")
     p.add_argument("--quiet", action="store_true", help="only the final JSON line")
 
 
@@ -707,6 +782,8 @@ def config_from_args(a: argparse.Namespace) -> EvalConfig:
         size=a.size,
         video=a.video,
         video_episodes=a.video_episodes,
+        results=a.results,
+        resume=a.resume,
     )
 
 

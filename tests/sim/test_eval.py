@@ -145,6 +145,32 @@ def test_closed_loop_through_server_and_client(server, tmp_path):
 
 
 @needs_ckpt
+def test_an_interrupted_run_resumes_from_its_results_file(server, tmp_path):
+    """Episodes are written as they end; --resume runs only the layouts not in the file, and refuses another run."""
+    from w2vla_client import W2VLAClient
+
+    path = tmp_path / "run.jsonl"
+    with W2VLAClient(server.grpc_address, timeout_s=30.0) as client:
+        client.connect()
+        first = ev.evaluate(client, ev.EvalConfig(episodes=2, max_steps=12, results=str(path)), print_fn=None)
+        lines = path.read_text().splitlines()
+        assert len(lines) == 3 and json.loads(lines[0])["run"]["max_steps"] == 12
+        assert [json.loads(x)["seed"] for x in lines[1:]] == [0, 1]
+        with path.open("a") as f:
+            f.write('{"seed": 2, "resu')  # the line a killed run was writing
+        with pytest.raises(ValueError, match="--resume"):
+            ev.evaluate(client, ev.EvalConfig(episodes=3, max_steps=12, results=str(path)), print_fn=None)
+        cfg = ev.EvalConfig(episodes=3, max_steps=12, results=str(path), resume=True)
+        out = ev.evaluate(client, cfg, print_fn=None)
+        with pytest.raises(ValueError, match=r"differs from this one in \['max_steps'\]"):
+            ev.evaluate(client, ev.EvalConfig(episodes=3, max_steps=13, results=str(path), resume=True), print_fn=None)
+    assert out["episodes"] == 3 and out["episodes_resumed"] == 2
+    assert out["seeds"] == [0, 2] and out["failed_seeds"][: len(first["failed_seeds"])] == first["failed_seeds"]
+    recs = [json.loads(x) for x in path.read_text().splitlines()[1:] if x.startswith('{"seed": ') and x.endswith("}")]
+    assert [r["seed"] for r in recs] == [0, 1, 2]  # layout 2 ran once, after the torn line
+
+
+@needs_ckpt
 def test_the_bundled_checkpoint_solves_fresh_layouts(server):
     """The bundled checkpoint is trained for pick-place (docs/demo.md): 6 full-length episodes on fresh layouts, at
     least half solved. A policy that ignored its views and state would solve none: the object and the goal move with
