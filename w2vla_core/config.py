@@ -221,6 +221,13 @@ class AdapterConfig:
         _check(self.num_blocks >= 1, "adapter.num_blocks", self.num_blocks, ">= 1")
 
 
+# torch.compile modes of the action head's Euler loop (FlowMatchingActionHead.compile_sampler, w2vla-serve
+# --compile-mode); the CUDA-graph ones record CUDA graphs (inductor on CUDA only). Torch-free, so the server's
+# config can validate them without importing torch.
+COMPILE_MODES = ("default", "max-autotune-no-cudagraphs", "reduce-overhead", "max-autotune")
+CUDA_GRAPH_MODES = ("reduce-overhead", "max-autotune")
+
+
 @dataclass(frozen=True)
 class ActionHeadConfig:
     """DiT flow-matching action head Pi_eta (GR00T / starVLA DiT-B)."""

@@ -17,13 +17,13 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
+from w2vla_core.config import COMPILE_MODES, CUDA_GRAPH_MODES
+
 RTC_SCHEDULES = ("exp", "linear", "ones", "zeros")
 STARVLA_ACTIONS = ("normalized", "robot")
-# Serving dtypes (`ServerConfig.dtype`, `w2vla-serve --dtype`) and torch.compile modes of the action head's Euler loop
-# (`compile_mode`; the last two record CUDA graphs, CUDA only: w2vla_core.action_head.flow_head.COMPILE_MODES).
+# Serving dtypes (`ServerConfig.dtype`, `w2vla-serve --dtype`). The torch.compile modes of the action head's Euler
+# loop (`compile_mode`) are the core's (w2vla_core.config; the CUDA-graph ones need a CUDA device).
 DTYPES = ("float32", "bfloat16", "float16")
-COMPILE_MODES = ("default", "max-autotune-no-cudagraphs", "reduce-overhead", "max-autotune")
-CUDA_GRAPH_MODES = ("reduce-overhead", "max-autotune")
 # The largest request any transport accepts (ServerConfig.max_message_bytes, `--max-message-mb`).
 DEFAULT_MAX_MESSAGE_BYTES = 32 * 1024 * 1024
 # Unset per-client quotas are this fraction of the global cap: 16 of 64 sessions, 32 of 128 connections.

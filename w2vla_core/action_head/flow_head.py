@@ -48,11 +48,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from w2vla_core.action_head.dit import CrossAttentionDiT
-from w2vla_core.config import ActionHeadConfig
-
-# torch.compile modes; the last two record CUDA graphs (inductor on CUDA only).
-COMPILE_MODES = ("default", "max-autotune-no-cudagraphs", "reduce-overhead", "max-autotune")
-CUDA_GRAPH_MODES = ("reduce-overhead", "max-autotune")
+from w2vla_core.config import COMPILE_MODES, CUDA_GRAPH_MODES, ActionHeadConfig
 
 
 def _draw_device(generator: torch.Generator | None, device: torch.device | str | None) -> torch.device:
