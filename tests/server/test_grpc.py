@@ -249,6 +249,39 @@ def test_client_deadline_mid_request_keeps_the_session_consistent(srv, stub):
             assert time.monotonic() < deadline
 
 
+def test_a_call_without_a_deadline_reaches_the_engine_as_no_timeout():
+    """gRPC reports "no deadline" as ~2^63 ns remaining; passed on, a lock's wait raises OverflowError (an internal
+    error on the stream) whenever the chunk is not ready yet. The engine must get None, and a caller's own deadline
+    must still arrive as the seconds left."""
+    from support import FakeEngine
+
+    from w2vla_server.transports.grpc_service import serve_grpc
+
+    seen: list = []
+
+    class Recording(FakeEngine):
+        def result(self, fut, timeout_s=None):
+            seen.append(timeout_s)
+            return super().result(fut, timeout_s)
+
+    engine = Recording(delay_s=0.05)  # the chunk is never ready when result() starts waiting
+    h = serve_grpc(engine, "127.0.0.1", 0)
+    try:
+        with grpc.insecure_channel(h.address) as ch:
+            st = rpc.PolicyServiceStub(ch)
+            md = engine.metadata
+            sid = st.CreateSession(pb.CreateSessionRequest(), timeout=T).session_id
+            reqs = [codec.encode_observation(make_observation(md, sid, t, seed=t)) for t in range(2)]
+            replies = list(st.Stream(iter(reqs)))  # no timeout=: no deadline
+            assert [r.WhichOneof("result") for r in replies] == ["chunk", "chunk"], replies
+            assert [r.chunk.start_step for r in replies] == [0, 1]
+            codec.decode_chunk(st.Act(codec.encode_observation(make_observation(md, sid, 2, seed=2)), timeout=T))
+    finally:
+        h.stop(1)
+    assert seen[:2] == [None, None], seen
+    assert 0 < seen[2] <= T + 1, seen  # gRPC rounds the deadline up a little
+
+
 def test_client_cancel_while_queued():
     with start_server(transports=("grpc",), seed=1, max_batch=8, max_wait_ms=1500) as s:
         st = rpc.PolicyServiceStub(s.grpc_channel())

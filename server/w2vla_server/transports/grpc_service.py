@@ -181,7 +181,7 @@ class PolicyServicer:
         Unary calls register one termination callback; a stream registers one for its whole life and passes
         `slot`, the one-element list holding its current request (so a long stream holds no per-request state).
         """
-        timeout = context.time_remaining()
+        timeout = _deadline_s(context)
         eng = self.engine
         fut = eng.submit(obs, request_id=rid)
         if slot is not None:
@@ -460,6 +460,20 @@ class _Call:
             self.closed = True
             gate.waiting.discard(self)
         gate.admission.release(self.cls, self.peer, self.stream)
+
+
+def _deadline_s(context: grpc.ServicerContext) -> float | None:
+    """Seconds left before the caller's deadline, or None for a call without one.
+
+    gRPC reports "no deadline" as a remaining time of about 2^63 ns or more, which a lock's wait cannot take
+    (OverflowError: timestamp out of range for platform time_t); the engine applies its own request timeout."""
+    left = context.time_remaining()
+    if left is None or left > _NO_DEADLINE_S:
+        return None
+    return max(0.0, float(left))
+
+
+_NO_DEADLINE_S = 1e6  # a remaining time beyond this (11 days) means the caller set no deadline
 
 
 class _Gate(grpc.ServerInterceptor):
