@@ -88,7 +88,14 @@ class W2VLA(nn.Module):
         special = SpecialIds.from_tokenizer(tokenizer, k)
         # With Qwen's own tokenizer the embedding matrix is resized to len(tokenizer) as the official code does
         # (151936 -> 151685 rows with the 16 latent tokens); the tiny tokenizer fits in the preset's rows as is.
-        resize = len(tokenizer) if cfg.vlm.pretrained_path or len(tokenizer) > cfg.vlm.vocab_size else None
+        # A checkpoint's loader passes the Qwen config saved with its weights: its vocab_size is the saved
+        # embedding's row count, whatever the tokenizer (an exported tiny model keeps its 384 rows).
+        if qwen_config is not None:
+            resize = None
+        elif cfg.vlm.pretrained_path or len(tokenizer) > cfg.vlm.vocab_size:
+            resize = len(tokenizer)
+        else:
+            resize = None
         self.vlm = QwenVLBackbone(
             cfg.vlm, special, qwen_config=qwen_config, load_weights=load_pretrained, vocab_size=resize
         )

@@ -409,6 +409,23 @@ def test_convert_both_ways_gives_the_same_outputs(run, tmp_path):
     _same(run["model"], load_official(back).model)
 
 
+def test_our_checkpoint_exported_to_official_loads_back_the_same(tmp_path):
+    """Ours -> official -> loaded as a run directory, starting from one of our checkpoints (not from an official run):
+    the tiny tokenizer uses fewer ids than the preset's 384 embedding rows, and the exported run must load with the
+    rows it was saved with (the loader used to resize them to len(tokenizer): a shape-mismatch error)."""
+    from w2vla_server.testing import tiny_libero_run
+
+    ckpt, _ = tiny_libero_run(tmp_path / "tiny")
+    mine = load_checkpoint(ckpt)
+    rows = mine.model.vlm.qwen.get_input_embeddings().weight.shape[0]
+    assert rows > len(mine.model.tokenizer)  # the case this test is about
+    run_dir = tmp_path / "official_run"
+    assert convert_main(["--to", "official", str(ckpt), str(run_dir)]) == 0
+    back = load_checkpoint(run_dir)  # detected as an official run directory
+    assert back.model.vlm.qwen.get_input_embeddings().weight.shape[0] == rows
+    _same(mine.model, back.model)
+
+
 # ----------------------------------------------------------------------------------------------- steps and keys
 @pytest.fixture(scope="module")
 def two_steps(base_vlm, tmp_path_factory):

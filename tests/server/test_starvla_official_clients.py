@@ -317,6 +317,73 @@ def test_libero_w2_client_episode_loop(libero):
     )
 
 
+def test_w2vla_serve_on_an_official_run_directory_serves_the_official_libero_client(tmp_path):
+    """The whole path a user of the official code takes: an official run directory (here `w2vla-convert --to
+    official` of a tiny LIBERO-shaped checkpoint), served by the `w2vla-serve --ckpt RUN_DIR` process as it is, and
+    the official LIBERO W2 client's episode loop against its --starvla-port."""
+    import os
+    import re
+    import subprocess
+    import sys
+    import time
+
+    from w2vla_core.official.cli import main as convert_main
+    from w2vla_server.testing import tiny_libero_run
+
+    ckpt, _ = tiny_libero_run(tmp_path / "tiny")
+    run_dir = tmp_path / "libero_run"
+    assert convert_main(["--to", "official", str(ckpt), str(run_dir)]) == 0
+    (pt,) = (run_dir / "checkpoints").glob("steps_*_pytorch_model.pt")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "w2vla_server", "--ckpt", str(run_dir), "--starvla-port", "0", "--no-grpc"]
+        + ["--no-http"],
+        stderr=subprocess.PIPE,
+        stdout=subprocess.DEVNULL,
+        text=True,
+        env=dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1"),
+    )
+    log: list[str] = []
+    try:
+        port = None
+        deadline = time.monotonic() + 120
+        while port is None and time.monotonic() < deadline:
+            line = proc.stderr.readline()
+            if not line and proc.poll() is not None:
+                break
+            log.append(line)
+            m = re.search(r"starvla listening on ws://127\.0\.0\.1:(\d+)", line)
+            port = int(m.group(1)) if m else None
+        assert port is not None, "".join(log)
+        while not any(" ready" in x for x in log):  # the engine's warm-up ends with "ready (warm-up ...)"
+            line = proc.stderr.readline()
+            assert line, "".join(log)
+            log.append(line)
+        assert any("from official run directory" in x for x in log), "".join(log)
+        c = LiberoW2Client(port, pt)
+        try:
+            assert c.wire.metadata["action_chunk_size"] == 8 and c.uses_state and c.frames == 8
+            acts = run_libero_episode(c, 1, "put the bowl on the plate", 20)
+            acts += run_libero_episode(c, 2, "open the top drawer", 9)
+        finally:
+            c.wire.close()
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(10)
+    assert len(c.replies) == 5  # env steps 0, 8, 16 of episode 1; 0, 8 of episode 2
+    for r in c.replies:
+        assert r["ok"] is True and r["data"]["normalized_actions"].shape == (1, 8, 7)
+        assert np.isfinite(r["data"]["normalized_actions"]).all()
+    stats = read_run(pt)[1]["libero_spatial_no_noops"]["action"]
+    lo, hi = np.array(stats["min"]), np.array(stats["max"])
+    a = np.stack(acts)
+    assert a.shape == (29, 7) and np.all(a >= lo - 1e-5) and np.all(a <= hi + 1e-5)
+    assert proc.returncode == 0, "".join(log)
+
+
 def test_libero_client_without_wrist_views_gets_a_fresh_session_history_per_episode(libero, tmp_path):
     """A checkpoint config with `wrist_history_frames: 1` makes the client send no `wrist_views`: the server's
     session history then advances once per chunk and restarts at the next episode."""
