@@ -218,6 +218,33 @@ def test_tensor_dims_are_typed_errors_in_process():
     assert o.images["main"].shape == (2, 1, 3)  # proto3 JSON writes int64 dims as strings
 
 
+@pytest.mark.parametrize(
+    "edit, field",
+    [
+        ({"step": 1 << 64}, "step"),
+        ({"state": [10**400, 0.0]}, "state"),
+        ({"instruction": 3}, "instruction"),
+        ({"wrist_history": {"wrist": np.zeros((4, 300, 300, 3), np.uint8).tolist()}}, "wrist_history['wrist']"),
+    ],
+)
+def test_a_refused_json_request_converts_no_image(monkeypatch, edit, field):
+    """The cheap fields and every nested list's shape are checked before any pixels are converted, so a flood of
+    bad requests with valid-looking frames costs no image work (each conversion of a 64 x 64 list is ~1 ms)."""
+    from w2vla_server.transports import http_app
+
+    converted: list[str] = []
+    real = http_app.image_from_json
+    monkeypatch.setattr(http_app, "image_from_json", lambda v, f, *a, **k: converted.append(f) or real(v, f, *a, **k))
+    frame = np.zeros((64, 64, 3), np.uint8).tolist()
+    body = {**obs(images={"main": frame, "wrist": frame}, stateless=True), **edit}
+    with pytest.raises(errors.InvalidObservationError) as e:
+        http_app.observation_from_json(body, "s", http_app.JsonLimits(max_image_side=128))
+    assert e.value.field == field, e.value
+    assert converted == []
+    ok = http_app.observation_from_json(obs(images={"main": frame, "wrist": frame}, stateless=True), "s")
+    assert ok.images["main"].shape == (64, 64, 3) and converted == ["images['main']", "images['wrist']"]
+
+
 # ----------------------------------------------------------------------------------------------- 3. slow peers
 def _talk(port: int, head: bytes, trickle: bytes = b"", every_s: float = 0.2, limit_s: float = 8.0):
     """Send `head`, then `trickle` after each quiet `every_s`; -> (seconds until the server closed, or None when it

@@ -318,6 +318,14 @@ def _list_dims(v: list) -> list[int]:
     return dims
 
 
+def _check_list(v: list, field: str, lim: JsonLimits, budget: _Pixels) -> None:
+    """A nested-list image's side limit and its share of the pixel budget, from the lists' lengths alone."""
+    dims = _list_dims(v)
+    if len(dims) >= 3 and max(dims[-3], dims[-2]) > lim.max_image_side:
+        raise _side_error(field, lim, f"a nested list of shape {tuple(dims)}")
+    budget.take(-(-math.prod(dims) // 3), field, f"a nested list of shape {tuple(dims)}")
+
+
 def image_from_json(v: Any, field: str, limits: JsonLimits | None = None, pixels: _Pixels | None = None) -> np.ndarray:
     lim = limits or JsonLimits()
     budget = pixels or _Pixels(lim.max_image_pixels)
@@ -328,10 +336,7 @@ def image_from_json(v: Any, field: str, limits: JsonLimits | None = None, pixels
             raise errors.invalid(field, "base64 of a PNG/JPEG file", "a string that is not base64") from None
         return _decode_image(raw, field, lim, budget)
     if isinstance(v, list):
-        dims = _list_dims(v)  # checked before np.asarray allocates anything
-        if len(dims) >= 3 and max(dims[-3], dims[-2]) > lim.max_image_side:
-            raise _side_error(field, lim, f"a nested list of shape {tuple(dims)}")
-        budget.take(-(-math.prod(dims) // 3), field, f"a nested list of shape {tuple(dims)}")
+        _check_list(v, field, lim, budget)  # before np.asarray allocates anything
         try:
             a = np.asarray(v)
         except (ValueError, TypeError, OverflowError):
@@ -400,6 +405,15 @@ def _views(m: Any, field: str, expected: str) -> Mapping:
     return m
 
 
+def _check_list_shapes(views: list[tuple[str, Any, str]], lim: JsonLimits) -> None:
+    """Every nested-list image's side limit and the request's pixel budget, from the lists' lengths alone, before
+    any of them is converted (image_from_json checks each again as it converts it)."""
+    budget = _Pixels(lim.max_image_pixels)
+    for _, v, field in views:
+        if isinstance(v, list):
+            _check_list(v, field, lim, budget)
+
+
 def observation_from_json(d: Any, session_id: str = "", limits: JsonLimits | None = None) -> Observation:
     """The JSON body of an act request -> Observation (see the module docstring for the schema and limits)."""
     lim = limits or JsonLimits()
@@ -440,16 +454,24 @@ def observation_from_json(d: Any, session_id: str = "", limits: JsonLimits | Non
     observe_only = d.get("observe_only", False)
     if not isinstance(observe_only, bool):
         raise errors.invalid("observe_only", "true or false", _kind(observe_only))
+    # The cheap fields first, then the images' shapes, and only then any pixel conversion: a request that is
+    # refused costs no image work.
+    instruction = _utf8(d.get("instruction", d.get("prompt", "")) or "", "instruction")
+    step = _int(d.get("step", 0), "step")
+    state = state_from_json(d.get("state"), "state", lim)
+    views = [(_utf8(k, "images (view name)"), v, f"images[{k!r}]") for k, v in images.items()]
+    views += [(_utf8(k, "wrist_history (view name)"), v, f"wrist_history[{k!r}]") for k, v in hist.items()]
+    _check_list_shapes(views, lim)
+    arrays = [image_from_json(v, field, lim, pixels) for _, v, field in views]
+    n = len(images)
     return Observation(
-        images={
-            _utf8(k, "images (view name)"): image_from_json(v, f"images[{k!r}]", lim, pixels) for k, v in images.items()
-        },
-        instruction=_utf8(d.get("instruction", d.get("prompt", "")) or "", "instruction"),
-        state=state_from_json(d.get("state"), "state", lim),
+        images={k: a for (k, _, _), a in zip(views[:n], arrays[:n], strict=True)},
+        instruction=instruction,
+        state=state,
         session_id=sid or session_id,
-        step=_int(d.get("step", 0), "step"),
+        step=step,
         timestamp=timestamp,
-        wrist_history={k: image_from_json(v, f"wrist_history[{k!r}]", lim, pixels) for k, v in hist.items()},
+        wrist_history={k: a for (k, _, _), a in zip(views[n:], arrays[n:], strict=True)},
         stateless=stateless,
         rtc=rtc,
         observe_only=observe_only,
