@@ -158,6 +158,14 @@ def build_parser() -> argparse.ArgumentParser:
         help=f"HTTP: open connections of one client host (default {d.http_max_connections_per_client})",
     )
     t.add_argument(
+        "--http-client-errors-per-s",
+        type=float,
+        default=d.http_client_errors_per_s,
+        metavar="R",
+        help="HTTP: requests of one client host that may be refused as bad input (400/413) per second, after a "
+        f"burst of 4x this; past it, 429 before the body is read (default {d.http_client_errors_per_s:g}; 0 = off)",
+    )
+    t.add_argument(
         "--openpi-episode-gap-s",
         type=float,
         metavar="S",
@@ -379,6 +387,7 @@ def config_from_args(a: argparse.Namespace) -> ServerConfig:
         http_json_workers=a.http_json_workers,
         http_max_connections=a.http_max_connections,
         http_max_connections_per_client=a.http_max_connections_per_client,
+        http_client_errors_per_s=a.http_client_errors_per_s,
         tls_cert=a.tls_cert,
         tls_key=a.tls_key,
         starvla_port=a.starvla_port,

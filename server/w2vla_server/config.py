@@ -100,6 +100,9 @@ class ServerConfig:
     # Open HTTP connections in all and of one client host; one more is answered 429 (typed error) and closed.
     http_max_connections: int = 256
     http_max_connections_per_client: int = 64
+    # Requests of one client host refused as bad input (400 / 413) per second, after a burst of 4x this; past it,
+    # its requests get 429 before their bodies are read (0 = no budget).
+    http_client_errors_per_s: float = 10.0
     # Torch device of the model ("cpu", "cuda", "cuda:1").
     device: str = "cpu"
     # Weights and compute dtype: "float32", or "bfloat16" / "float16" (every weight cast to it, the forward under
@@ -214,6 +217,8 @@ class ServerConfig:
             v = getattr(self, name)
             _check(math.isfinite(v) and v >= 0, name, v, "seconds >= 0 (0 = no deadline)")
         _check(self.http_json_workers >= 0, "http_json_workers", self.http_json_workers, ">= 0")
+        v = self.http_client_errors_per_s
+        _check(math.isfinite(v) and v >= 0, "http_client_errors_per_s", v, "requests per second >= 0 (0 = no budget)")
         for name in ("http_max_connections", "http_max_connections_per_client"):
             _check(getattr(self, name) >= 1, name, getattr(self, name), "an int >= 1")
         _check(

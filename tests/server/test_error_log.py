@@ -62,7 +62,8 @@ def test_an_http_flood_of_bad_requests_is_a_few_log_lines(monkeypatch, caplog):
     from w2vla_server.transports import http_app
 
     monkeypatch.setattr(http_app, "errlog", ClientErrorLog(http_app.log, "HTTP", burst=10, window_s=60.0))
-    handle = http_app.serve_http(FakeEngine(image_size=32), "127.0.0.1", 0)
+    # no client-error budget: every one of the 60 bad requests is parsed and refused (and would be logged)
+    handle = http_app.serve_http(FakeEngine(image_size=32), "127.0.0.1", 0, client_errors_per_s=0)
     try:
         with caplog.at_level(logging.INFO), httpx.Client(base_url=handle.url, trust_env=False, timeout=30) as c:
             for i in range(60):

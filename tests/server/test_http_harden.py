@@ -245,6 +245,64 @@ def test_a_refused_json_request_converts_no_image(monkeypatch, edit, field):
     assert ok.images["main"].shape == (64, 64, 3) and converted == ["images['main']", "images['wrist']"]
 
 
+def test_client_error_budget_is_a_token_bucket_per_host():
+    from w2vla_server.transports.edge import ClientErrorBudget
+
+    now = [0.0]
+    b = ClientErrorBudget(per_s=2.0, burst=3, max_clients=2, clock=lambda: now[0])
+    for _ in range(3):
+        assert b.retry_after_s("a") == 0.0
+        b.charge("a")
+    assert b.retry_after_s("a") == pytest.approx(0.5)  # empty: one token back after 1 / per_s
+    assert b.retry_after_s("b") == 0.0  # another host has its own budget
+    now[0] = 0.5
+    assert b.retry_after_s("a") == 0.0
+    b.charge("a")
+    assert b.retry_after_s("a") > 0
+    e = b.refusal(0.5)
+    assert e.code == "RESOURCE_EXHAUSTED" and e.field == "client_errors" and "3" in e.expected and "2/s" in e.expected
+    assert b.refused == 2
+    b.charge("b"), b.charge("c")  # over max_clients: the hosts whose buckets have refilled are forgotten
+    now[0] = 100.0
+    b.charge("d")
+    assert set(b._buckets) <= {"d"}
+    off = ClientErrorBudget(per_s=0)
+    for _ in range(10):
+        off.charge("a")
+    assert off.retry_after_s("a") == 0.0
+
+
+def test_a_client_over_its_error_budget_gets_429_unread_and_others_are_served(monkeypatch):
+    """burst 3 at 2/s: three bad requests are 400s, the next request of that host (a good one too) is 429 with
+    Retry-After and its body is never parsed; another host is served meanwhile; the budget refills."""
+    from w2vla_server.transports import http_app
+
+    parsed: list[int] = []
+    real = http_app.observation_from_json
+    monkeypatch.setattr(http_app, "observation_from_json", lambda d, *a, **k: parsed.append(1) or real(d, *a, **k))
+    handle = serve_http(FakeEngine(image_size=SIZE), "127.0.0.1", 0, client_errors_per_s=2.0, client_errors_burst=3)
+    bad = obs(step=-1.5)
+    good = obs(stateless=True, wrist_history={"wrist": [frame()] * 4})
+    try:
+        with httpx.Client(base_url=handle.url, trust_env=False, timeout=10) as c:
+            assert [c.post("/v1/act", json=bad).status_code for _ in range(3)] == [400, 400, 400]
+            n = len(parsed)
+            r = c.post("/v1/act", json=good)
+            d = r.json()
+            assert r.status_code == 429 and d["code"] == "RESOURCE_EXHAUSTED" and d["field"] == "client_errors", d
+            assert int(r.headers["retry-after"]) >= 1 and len(parsed) == n  # refused before parsing
+            other = httpx.Client(
+                base_url=handle.url, trust_env=False, timeout=10, transport=httpx.HTTPTransport(local_address="127.0.0.2")
+            )
+            with other:
+                assert other.post("/v1/act", json=good).status_code == 200
+            time.sleep(0.6)  # one token back
+        with httpx.Client(base_url=handle.url, trust_env=False, timeout=10) as c:
+            assert c.post("/v1/act", json=good).status_code == 200
+    finally:
+        handle.stop(5)
+
+
 # ----------------------------------------------------------------------------------------------- 3. slow peers
 def _talk(port: int, head: bytes, trickle: bytes = b"", every_s: float = 0.2, limit_s: float = 8.0):
     """Send `head`, then `trickle` after each quiet `every_s`; -> (seconds until the server closed, or None when it

@@ -145,6 +145,70 @@ class ClientErrorLog:
         return True
 
 
+class ClientErrorBudget:
+    """Refused requests per client host, a token bucket each: a client may have `burst` requests refused for its
+    own mistakes (bad input: 400 / 413), then `per_s` a second. While its bucket is empty, its next requests are
+    refused at once with RESOURCE_EXHAUSTED (`field: client_errors`, HTTP 429 with Retry-After), before their
+    bodies are read or parsed. A flood of malformed requests thus costs the server a dictionary lookup each,
+    not a parse; a well-behaved robot never spends any of its budget. `per_s=0` turns it off.
+
+        >>> budget = ClientErrorBudget(per_s=10, burst=40)
+        >>> budget.retry_after_s("10.0.0.5")              # 0.0: not blocked
+        0.0
+        >>> budget.charge("10.0.0.5")                     # after each 400 / 413 sent to it
+    """
+
+    def __init__(
+        self, per_s: float = 10.0, burst: int = 40, max_clients: int = 4096, clock: Callable[[], float] = time.monotonic
+    ) -> None:
+        self.per_s, self.burst, self.max_clients = float(per_s), float(burst), int(max_clients)
+        self._clock = clock
+        self._buckets: dict[str, tuple[float, float]] = {}  # host -> (tokens, when)
+        self._lock = threading.Lock()
+        self.refused = 0  # requests refused because their client's budget was spent
+
+    @property
+    def enabled(self) -> bool:
+        return self.per_s > 0
+
+    def _tokens(self, host: str, now: float) -> float:
+        tokens, when = self._buckets.get(host, (self.burst, now))
+        return min(self.burst, tokens + (now - when) * self.per_s)
+
+    def retry_after_s(self, host: str) -> float:
+        """0 if `host` may send a request now; else the seconds until its bucket holds one token again."""
+        if not self.enabled:
+            return 0.0
+        with self._lock:
+            if host not in self._buckets:
+                return 0.0
+            tokens = self._tokens(host, self._clock())
+            if tokens >= 1.0:
+                return 0.0
+            self.refused += 1
+            return (1.0 - tokens) / self.per_s
+
+    def charge(self, host: str) -> None:
+        """One refused request of `host` (a bad input it sent)."""
+        if not self.enabled:
+            return
+        with self._lock:
+            now = self._clock()
+            self._buckets[host] = (max(0.0, self._tokens(host, now) - 1.0), now)
+            if len(self._buckets) > self.max_clients:  # forget the clients whose buckets have refilled
+                self._buckets = {h: b for h, b in self._buckets.items() if self._tokens(h, now) < self.burst}
+
+    def refusal(self, retry_s: float) -> errors.ResourceExhaustedError:
+        """The typed error for a client whose budget is spent."""
+        return errors.ResourceExhaustedError(
+            f"client_errors: expected at most {self.burst:g} refused requests at once, then {self.per_s:g} a "
+            f"second; this client is over that budget, retry in {retry_s:.2g} s",
+            field="client_errors",
+            expected=f"<= {self.burst:g} refused requests at once, then {self.per_s:g}/s",
+            got="more",
+        )
+
+
 @dataclass(frozen=True)
 class TLSFiles:
     """A server certificate chain and its private key (PEM files) for the transports that serve TLS: gRPC, HTTP

@@ -72,6 +72,9 @@ table). Every refusal is a typed 4xx naming the field, what was expected and wha
   one more gets 429 with the typed RESOURCE_EXHAUSTED error (field `connections` / `connections_per_client`) and
   is closed. An idle keep-alive connection is closed after 30 s (uvicorn's keep-alive), a silent new one after
   `header_timeout_s`.
+- Refused requests: a client host may have `client_errors_burst` (40) requests refused as bad input (400 / 413),
+  then `client_errors_per_s` (10) a second; past that its requests get 429 RESOURCE_EXHAUSTED (field
+  `client_errors`, Retry-After) before their bodies are read, so a flood of malformed bodies is not parsed.
 - Body: all of it within `body_timeout_s` (30 s) of the app starting to read it, else 408 + close (the slow-upload
   "slowloris"); at most `max_message_bytes` (413). Bytes a client keeps sending after its reply (a body the route
   did not read) get `header_timeout_s` too.
@@ -128,6 +131,7 @@ from w2vla_client.types import ActionChunk, Observation, RTCRequest
 from w2vla_server.engine.api import EngineAPI
 from w2vla_server.transports.edge import (
     DEFAULT_MAX_MESSAGE_BYTES,
+    ClientErrorBudget,
     ClientErrorLog,
     TLSFiles,
     as_typed_error,
@@ -167,6 +171,8 @@ MAX_JSON_DEPTH = 64  # arrays and objects inside each other
 MAX_JSON_ITEMS = 1 << 23  # array elements and object members in one body (8,388,608)
 IMAGE_SCALE = 4.0  # an encoded or nested-list image's side, as a multiple of the model's input size
 MAX_IMAGE_PIXELS = 1 << 24  # decoded pixels of one request's encoded and nested-list images together (16.8 M)
+CLIENT_ERRORS_BURST = 40  # requests of one client host refused as bad input (400 / 413) before its budget is spent
+CLIENT_ERRORS_PER_S = 10.0  # ... and how fast it refills; then 429 before the body is read (0 = no budget)
 JSON_WORKERS = 1  # processes parsing JSON bodies above JSON_OFFLOAD_BYTES; 0: a thread of this process
 # Fixed limits.
 FALLBACK_IMAGE_SIDE = 4096  # the image side limit when the metadata has no image size (ServerConfig.max_image_side)
@@ -613,6 +619,8 @@ def build_app(
     image_scale: float = IMAGE_SCALE,
     max_image_pixels: int = MAX_IMAGE_PIXELS,
     json_workers: int = JSON_WORKERS,
+    client_errors_per_s: float = CLIENT_ERRORS_PER_S,
+    client_errors_burst: int = CLIENT_ERRORS_BURST,
 ):
     """The FastAPI app over `engine` (an `EngineAPI`); `serve_http` runs it. Usable with any ASGI server.
 
@@ -620,7 +628,9 @@ def build_app(
     `max_json_depth` / `max_json_items` a JSON body's structure; an encoded or nested-list image may have
     `image_scale` x the model's input size per side, and one request's images `max_image_pixels` decoded pixels;
     JSON act bodies above JSON_OFFLOAD_BYTES are parsed by `json_workers` processes (0: a thread, which holds the
-    GIL, so the loop stalls while it parses). `app.state.w2vla_close()` stops those processes."""
+    GIL, so the loop stalls while it parses); a client host may have `client_errors_burst` requests refused as bad
+    input, then `client_errors_per_s` a second, before its requests get 429 unread (`ClientErrorBudget`; 0 = no
+    budget). `app.state.w2vla_close()` stops those processes."""
     from fastapi import FastAPI
     from fastapi.exceptions import RequestValidationError
     from fastapi.openapi.utils import get_openapi
@@ -630,6 +640,7 @@ def build_app(
     from starlette.routing import Match
 
     replies: Counter = Counter()  # (route, code) -> count, exposed on /metrics
+    budget = ClientErrorBudget(client_errors_per_s, client_errors_burst)
     asyncio_timeout = getattr(asyncio, "timeout", None)  # Python 3.11+; 3.10: asyncio.wait_for
 
     def error_response(
@@ -695,10 +706,22 @@ def build_app(
         return Response(json.dumps(msg_json() if callable(msg_json) else msg_json), status, headers, JSON_TYPE)
 
     async def guarded(request: Request, route: str, fn):
-        """Token, size limit, body deadline and one error schema around an endpoint body `fn(request, proto) ->
-        Response` (`proto`: reply in protobuf). The probes and the docs do not come through here, so they need no
-        token."""
+        """The client-error budget, token, size limit, body deadline and one error schema around an endpoint body
+        `fn(request, proto) -> Response` (`proto`: reply in protobuf). The probes and the docs do not come through
+        here, so they need no token. A client over its budget of refused requests gets 429 before its body is
+        read; each 400 / 413 it gets is charged to it."""
         proto = _proto_reply(request.headers)
+        host = client_host(request.client.host) if request.client else ""
+        wait = budget.retry_after_s(host)
+        if wait > 0:
+            hdr = {"retry-after": str(max(1, math.ceil(wait))), "connection": "close"}  # the body is not read
+            return error_response(budget.refusal(wait), proto, route, 429, headers=hdr)
+        resp = await _guarded(request, route, fn, proto)
+        if resp.status_code in (400, 413):
+            budget.charge(host)
+        return resp
+
+    async def _guarded(request: Request, route: str, fn, proto: bool):
         try:
             check_token(token, request.headers.get("authorization"))
             cl = request.headers.get("content-length")
@@ -1483,6 +1506,8 @@ def serve_http(
     image_scale: float = IMAGE_SCALE,
     max_image_pixels: int = MAX_IMAGE_PIXELS,
     json_workers: int = JSON_WORKERS,
+    client_errors_per_s: float = CLIENT_ERRORS_PER_S,
+    client_errors_burst: int = CLIENT_ERRORS_BURST,
     max_connections: int | None = MAX_CONNECTIONS,
     max_connections_per_client: int | None = MAX_CONNECTIONS_PER_CLIENT,
     tls: TLSFiles | None = None,
@@ -1507,6 +1532,8 @@ def serve_http(
         image_scale=image_scale,
         max_image_pixels=max_image_pixels,
         json_workers=json_workers,
+        client_errors_per_s=client_errors_per_s,
+        client_errors_burst=client_errors_burst,
     )
     if tls is not None:
         tls.ssl_context()  # unreadable or mismatched files: a clear OSError now, not a dead server thread
