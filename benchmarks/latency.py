@@ -592,6 +592,31 @@ def _busy(seconds: float) -> None:
         a = torch.tanh(a @ a)
 
 
+def thread_wake_us(n: int = 300) -> dict[str, float]:
+    """The machine's cost of one hand-off between threads, in microseconds: a thread blocked on a lock until
+    another releases it, release to running again (p10 / p50 / p90 over `n`). Every reply pays one such hand-off
+    (the engine's worker thread -> the transport's thread), which no transport change removes."""
+    import threading
+
+    out: list[float] = []
+    for _ in range(n):
+        lock, t = threading.Lock(), [0.0]
+        lock.acquire()
+
+        def release(lock=lock, t=t) -> None:
+            time.sleep(0.001)  # the main thread is asleep in acquire() by now
+            t[0] = time.perf_counter()
+            lock.release()
+
+        th = threading.Thread(target=release)
+        th.start()
+        lock.acquire()
+        out.append((time.perf_counter() - t[0]) * 1e6)
+        th.join()
+    p = pct(out)
+    return {"p10": float(np.percentile(out, 10)), "p50": p["p50"], "p90": p["p90"], "n": n}
+
+
 @contextlib.contextmanager
 def bare_server(name: str, work_s: float) -> Iterator[Callable[[bytes], tuple[float, float]]]:
     """A minimal server for one transport that spends `work_s` of torch compute per request and replies 200 bytes,
@@ -966,6 +991,12 @@ def table(res: dict[str, Any]) -> str:
             "(no decode, no engine), ovh p50; ours = ovh - bare;"
         )
         L.append("   bare0 = that bare transport with no compute between request and reply, back to back)")
+        w = res.get("thread_wake_us")
+        if w:
+            L.append(
+                f"  thread wake on this machine (lock release -> the waiting thread running, {w['n']} times): "
+                f"p50 {w['p50']:.0f} us (p10 {w['p10']:.0f}, p90 {w['p90']:.0f}); every reply pays one"
+            )
     par = res["parallel"]
     if par.get("runs"):
         L.append("")
@@ -1291,6 +1322,7 @@ def _main(a: argparse.Namespace) -> int:
 
     # ---- transports, back to back (no batching wait: one client at a time)
     if a.transports:
+        res["thread_wake_us"] = thread_wake_us()
         if payload_bytes(images, state) < FLOOR_PAYLOAD_BYTES // 2:
             notes.append(
                 f"payload {res['payload']['desc']} is smaller than the floors' 301 KB; "
@@ -1511,6 +1543,7 @@ def summary(res: dict[str, Any]) -> dict[str, Any]:
         "stages_p99": {s: ip["stages_ms"][s]["p99"] for s in STAGES},
         "stage_sum_within_total": ip["stage_sum_within_total"],
         "payload_bytes": res["payload"]["bytes"],
+        "thread_wake_us": res.get("thread_wake_us"),
         "malloc_tuned": res["malloc_tuned"],
         "omp_wait_policy": res["omp_wait_policy"],
         "load_avg": [res["load_avg_start"], res.get("load_avg_end")],

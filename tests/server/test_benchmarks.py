@@ -103,6 +103,9 @@ def test_tiny_in_process_grpc_and_one_session(latency, capsys, tmp_path):
     assert g["overhead_over_bare_ms"] == pytest.approx(g["overhead_ms"] - g["bare_overhead_ms"], abs=2e-3)
     # ... and again with no compute in between (the transport alone, back to back).
     assert _positive(g["bare_no_compute_overhead_ms"]) and g["bare_no_compute_overhead_ms"] < rt["p50"]
+    w = d["thread_wake_us"]  # the machine's thread hand-off, measured in the same run
+    assert w["n"] == 300 and 0 < w["p10"] <= w["p50"] <= w["p90"], w
+    assert "thread wake on this machine" in out
     assert d["malloc_tuned"] is True
     mem = d["memory"]  # on CPU only the host's peak RSS (the device columns are CUDA's allocator)
     assert _positive(mem["host_peak_rss_mib"]) and mem["peak_allocated_mib"] is None
