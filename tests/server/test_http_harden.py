@@ -292,7 +292,10 @@ def test_a_client_over_its_error_budget_gets_429_unread_and_others_are_served(mo
             assert r.status_code == 429 and d["code"] == "RESOURCE_EXHAUSTED" and d["field"] == "client_errors", d
             assert int(r.headers["retry-after"]) >= 1 and len(parsed) == n  # refused before parsing
             other = httpx.Client(
-                base_url=handle.url, trust_env=False, timeout=10, transport=httpx.HTTPTransport(local_address="127.0.0.2")
+                base_url=handle.url,
+                trust_env=False,
+                timeout=10,
+                transport=httpx.HTTPTransport(local_address="127.0.0.2"),
             )
             with other:
                 assert other.post("/v1/act", json=good).status_code == 200
