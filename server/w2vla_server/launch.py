@@ -11,7 +11,6 @@ import importlib
 import importlib.util
 import inspect
 import logging
-import math
 from pathlib import Path
 from typing import Any
 
@@ -132,7 +131,6 @@ def transport_kwargs(name: str, cfg: ServerConfig) -> dict[str, Any]:
             "max_connections": cfg.http_max_connections,
             "max_connections_per_client": cfg.http_max_connections_per_client,
             "client_errors_per_s": cfg.http_client_errors_per_s,
-            "client_errors_burst": max(1, math.ceil(4 * cfg.http_client_errors_per_s)),
         }
     if name == "zenoh":
         listen = list(cfg.zenoh_listen) or [f"tcp/{cfg.host}:7447"]

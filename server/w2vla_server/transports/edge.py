@@ -18,6 +18,7 @@ import functools
 import hmac
 import ipaddress
 import logging
+import math
 import ssl
 import threading
 import time
@@ -152,15 +153,23 @@ class ClientErrorBudget:
     bodies are read or parsed. A flood of malformed requests thus costs the server a dictionary lookup each,
     not a parse; a well-behaved robot never spends any of its budget. `per_s=0` turns it off.
 
-        >>> budget = ClientErrorBudget(per_s=10, burst=40)
+        >>> budget = ClientErrorBudget(per_s=10)           # a burst of 40, then 10 a second
         >>> budget.retry_after_s("10.0.0.5")              # 0.0: not blocked
         0.0
         >>> budget.charge("10.0.0.5")                     # after each 400 / 413 sent to it
     """
 
+    BURST_S = 4.0  # the default burst: this many seconds of refill (40 at 10/s)
+
     def __init__(
-        self, per_s: float = 10.0, burst: int = 40, max_clients: int = 4096, clock: Callable[[], float] = time.monotonic
+        self,
+        per_s: float = 10.0,
+        burst: int | None = None,
+        max_clients: int = 4096,
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
+        if burst is None:
+            burst = max(1, math.ceil(self.BURST_S * per_s))
         self.per_s, self.burst, self.max_clients = float(per_s), float(burst), int(max_clients)
         self._clock = clock
         self._buckets: dict[str, tuple[float, float]] = {}  # host -> (tokens, when)

@@ -171,8 +171,8 @@ MAX_JSON_DEPTH = 64  # arrays and objects inside each other
 MAX_JSON_ITEMS = 1 << 23  # array elements and object members in one body (8,388,608)
 IMAGE_SCALE = 4.0  # an encoded or nested-list image's side, as a multiple of the model's input size
 MAX_IMAGE_PIXELS = 1 << 24  # decoded pixels of one request's encoded and nested-list images together (16.8 M)
-CLIENT_ERRORS_BURST = 40  # requests of one client host refused as bad input (400 / 413) before its budget is spent
-CLIENT_ERRORS_PER_S = 10.0  # ... and how fast it refills; then 429 before the body is read (0 = no budget)
+CLIENT_ERRORS_PER_S = 10.0  # requests of one client host refused as bad input (400 / 413) a second, after a burst
+# of ClientErrorBudget.BURST_S x this (40); then 429 before the body is read (0 = no budget)
 JSON_WORKERS = 1  # processes parsing JSON bodies above JSON_OFFLOAD_BYTES; 0: a thread of this process
 # Fixed limits.
 FALLBACK_IMAGE_SIDE = 4096  # the image side limit when the metadata has no image size (ServerConfig.max_image_side)
@@ -620,7 +620,7 @@ def build_app(
     max_image_pixels: int = MAX_IMAGE_PIXELS,
     json_workers: int = JSON_WORKERS,
     client_errors_per_s: float = CLIENT_ERRORS_PER_S,
-    client_errors_burst: int = CLIENT_ERRORS_BURST,
+    client_errors_burst: int | None = None,
 ):
     """The FastAPI app over `engine` (an `EngineAPI`); `serve_http` runs it. Usable with any ASGI server.
 
@@ -628,9 +628,9 @@ def build_app(
     `max_json_depth` / `max_json_items` a JSON body's structure; an encoded or nested-list image may have
     `image_scale` x the model's input size per side, and one request's images `max_image_pixels` decoded pixels;
     JSON act bodies above JSON_OFFLOAD_BYTES are parsed by `json_workers` processes (0: a thread, which holds the
-    GIL, so the loop stalls while it parses); a client host may have `client_errors_burst` requests refused as bad
-    input, then `client_errors_per_s` a second, before its requests get 429 unread (`ClientErrorBudget`; 0 = no
-    budget). `app.state.w2vla_close()` stops those processes."""
+    GIL, so the loop stalls while it parses); a client host may have `client_errors_burst` (default: 4 s of
+    refill) requests refused as bad input, then `client_errors_per_s` a second, before its requests get 429 unread
+    (`ClientErrorBudget`; 0 = no budget). `app.state.w2vla_close()` stops those processes."""
     from fastapi import FastAPI
     from fastapi.exceptions import RequestValidationError
     from fastapi.openapi.utils import get_openapi
@@ -1507,7 +1507,7 @@ def serve_http(
     max_image_pixels: int = MAX_IMAGE_PIXELS,
     json_workers: int = JSON_WORKERS,
     client_errors_per_s: float = CLIENT_ERRORS_PER_S,
-    client_errors_burst: int = CLIENT_ERRORS_BURST,
+    client_errors_burst: int | None = None,
     max_connections: int | None = MAX_CONNECTIONS,
     max_connections_per_client: int | None = MAX_CONNECTIONS_PER_CLIENT,
     tls: TLSFiles | None = None,
