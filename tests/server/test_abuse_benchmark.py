@@ -134,7 +134,12 @@ def test_quick_run_prints_a_phase_per_attack_with_the_documented_keys():
     o = headers["attack"]["outcome"]
     assert o["calls opened"] > 32 and o["calls ended by server"] >= o["calls opened"] - 40
     assert headers["attack"]["notes"]["status of 8 such calls"] == {"UNAUTHENTICATED": 8}
-    # Malformed requests: refused as client errors (400 / INVALID_ARGUMENT), never a 5xx or another status.
+    # Malformed requests: refused as client errors (400 / INVALID_ARGUMENT), never a 5xx or another status. A
+    # machine fast enough to send more than the HTTP client-error budget (a burst of 40, then 10/s) in the phase
+    # also sees 429 client_errors: the budget refusing the flood unread, which it may do only after the burst.
     o = bad["attack"]["outcome"]
     assert sum(o.values()) >= 3
-    assert all(k.startswith("http 400") or k == "grpc INVALID_ARGUMENT" for k in o), o
+    budget = "http 429 client_errors"
+    assert all(k.startswith("http 400") or k in ("grpc INVALID_ARGUMENT", budget) for k in o), o
+    if budget in o:
+        assert sum(n for k, n in o.items() if k.startswith("http 400")) >= 40, o
