@@ -6,6 +6,7 @@
     MUJOCO_GL=egl w2vla-sim record --env libero/libero_object/1 --env libero/libero_object/6 --episodes 20 \
         --out data/libero-object-2 --size 128           # two LIBERO tasks, 20 episodes each, one dataset
     MUJOCO_GL=egl w2vla-sim expert --env libero/libero_object/1 --env libero/libero_object/6 --episodes 30
+    MUJOCO_GL=egl w2vla-sim record --env mt10 --episodes 50 --size 64 --out data/mt10   # Meta-World MT10's 10 tasks
     w2vla-sim list
 
 ``record`` shows a progress bar per episode on stderr and prints one JSON object as its last stdout line::
@@ -14,7 +15,8 @@
 
 It exits 1 if fewer than ``--episodes`` successful episodes (per env) could be recorded within ``--max-attempts``.
 
-``eval_main`` is the ``w2vla-eval`` entry point: `w2vla_sim.eval`, or `w2vla_sim.libero_eval` with ``--suite``.
+``eval_main`` is the ``w2vla-eval`` entry point: `w2vla_sim.eval`; `w2vla_sim.mt10` with ``--suite mt10``;
+`w2vla_sim.libero_eval` with a LIBERO ``--suite``.
 """
 
 from __future__ import annotations
@@ -42,7 +44,7 @@ def _parser() -> argparse.ArgumentParser:
         action="append",
         default=None,
         help=f"registry name (default {DEFAULT_ENV}; see `w2vla-sim list`); repeat to record several envs with the "
-        "same views, state and action (e.g. LIBERO tasks of one suite) into one dataset",
+        "same views, state and action (e.g. LIBERO tasks of one suite) into one dataset; mt10 = the ten MT10 envs",
     )
     r.add_argument("--episodes", type=int, required=True, help="successful episodes to write (per env)")
     r.add_argument("--out", required=True, help="dataset root folder (must not exist or be empty)")
@@ -59,7 +61,12 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
 
     x = sub.add_parser("expert", help="the scripted expert's own success rate on train layouts (nothing rendered)")
-    x.add_argument("--env", action="append", required=True, help="registry name (repeat for several envs)")
+    x.add_argument(
+        "--env",
+        action="append",
+        required=True,
+        help="registry name (repeat for several envs; mt10 = the ten MT10 envs)",
+    )
     x.add_argument("--episodes", type=int, required=True, help="train layouts per env")
     x.add_argument("--seed", type=int, default=0, help="first train layout index (default 0)")
 
@@ -67,8 +74,22 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+def _expand(envs: list[str] | None) -> list[str] | None:
+    """``mt10`` stands for Meta-World's ten MT10 envs (`w2vla_sim.mt10.MT10_TASKS`), in their order."""
+    if envs is None:
+        return None
+    from w2vla_sim.mt10 import SUITE, env_names
+
+    out: list[str] = []
+    for e in envs:
+        out += env_names() if e == SUITE else [e]
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    if args.command in ("record", "expert"):
+        args.env = _expand(args.env)
     logging.basicConfig(
         level=getattr(logging, str(args.log_level).upper(), logging.WARNING),
         format="%(levelname)s %(name)s: %(message)s",
@@ -120,10 +141,17 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def eval_main(argv: list[str] | None = None) -> int:
-    """``w2vla-eval``: Meta-World / gym-aloha closed-loop evaluation (`w2vla_sim.eval`), or LIBERO's official
-    protocol (`w2vla_sim.libero_eval`) when ``--suite`` is given."""
+    """``w2vla-eval``: Meta-World / gym-aloha closed-loop evaluation (`w2vla_sim.eval`), Meta-World MT10 with
+    ``--suite mt10`` (`w2vla_sim.mt10`), or LIBERO's official protocol (`w2vla_sim.libero_eval`) with another
+    ``--suite``."""
     argv = sys.argv[1:] if argv is None else list(argv)
     if any(a == "--suite" or a.startswith("--suite=") for a in argv):
+        from w2vla_sim.mt10 import SUITE
+
+        if SUITE in argv or f"--suite={SUITE}" in argv:
+            from w2vla_sim.mt10 import main as mt10_main
+
+            return mt10_main(argv)
         from w2vla_sim.libero_eval import main as libero_main
 
         return libero_main(argv)

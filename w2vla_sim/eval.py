@@ -687,6 +687,65 @@ def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
     return max(0.0, c - h), min(1.0, c + h)
 
 
+def save_success_chart(
+    labels: Sequence[str],
+    rates: Sequence[float],
+    ci95: Sequence[Sequence[float]],
+    title: str,
+    path: str | os.PathLike[str],
+    xlabel: str = "task",
+) -> str:
+    """Success per task with its 95 % interval as a bar chart (PNG); matplotlib when installed, else Pillow.
+    Returns which drew it."""
+    tasks = list(labels)
+    rates = [float(r) for r in rates]
+    los = [float(c[0]) for c in ci95]
+    his = [float(c[1]) for c in ci95]
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        plt = None
+    if plt is not None:
+        wide = max((len(str(s)) for s in tasks), default=1) > 3
+        fig, ax = plt.subplots(figsize=(1.0 + (0.9 if wide else 0.6) * len(tasks), 3.6 if wide else 3.2))
+        x = np.arange(len(tasks))
+        err = np.array(
+            [[r - lo for r, lo in zip(rates, los, strict=True)], [hi - r for r, hi in zip(rates, his, strict=True)]]
+        )
+        ax.bar(x, rates, color="#4c72b0", yerr=np.clip(err, 0, None), capsize=3)
+        ax.set_xticks(x, labels, rotation=30 if wide else 0, ha="right" if wide else "center", fontsize=8)
+        ax.set_ylim(0, 1.05)
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel("success (95% Wilson)")
+        ax.set_title(title, fontsize=9)
+        fig.tight_layout()
+        fig.savefig(path, dpi=100)
+        plt.close(fig)
+        return "matplotlib"
+    from PIL import Image, ImageDraw
+
+    step = 8 * min(16, max((len(str(s)) for s in tasks), default=1)) + 12 if tasks else 40
+    step = max(40, step)
+    w, h, pad, bw = 60 + step * len(tasks), 240, 30, 24
+    img = Image.new("RGB", (w, h), "white")
+    d = ImageDraw.Draw(img)
+    d.text((5, 5), title, fill="black")
+    base = h - pad
+    scale = h - 2 * pad - 10
+    for i, (r, lo, hi) in enumerate(zip(rates, los, his, strict=True)):
+        x0 = pad + step * i
+        d.rectangle([x0, base - r * scale, x0 + bw, base], fill=(76, 114, 176))
+        cx = x0 + bw // 2
+        d.line([cx, base - hi * scale, cx, base - lo * scale], fill="black")
+        d.text((x0 + 2, base + 4), str(tasks[i])[:16], fill="black")
+    d.line([pad - 4, base, w - 5, base], fill="black")
+    img.save(path)
+    return "pillow"
+
+
 # ----------------------------------------------------------------------------------------------- CLI
 def build_parser(prog: str = "w2vla-eval") -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
@@ -825,6 +884,7 @@ __all__ = [
     "fresh_layouts",
     "main",
     "run_episode",
+    "save_success_chart",
     "wilson",
 ]
 

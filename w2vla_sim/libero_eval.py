@@ -214,54 +214,16 @@ def summarize(
 
 
 def save_chart(summary: dict[str, Any], path: Path) -> str:
-    """Per-task success with Wilson intervals as a bar chart; matplotlib when installed, else Pillow. Returns which."""
+    """Per-task success with Wilson intervals as a bar chart (:func:`w2vla_sim.eval.save_success_chart`)."""
     tasks = summary["tasks"]
-    rates = [p["success_rate"] or 0.0 for p in tasks]
-    los = [p["success_ci95"][0] for p in tasks]
-    his = [p["success_ci95"][1] for p in tasks]
-    labels = [f"{p['task_id']}" for p in tasks]
     which = "full protocol" if summary["full_protocol"] else "subset"
-    title = f"{summary['suite']}: {summary['successes']}/{summary['episodes']} ({which})"
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        plt = None
-    if plt is not None:
-        fig, ax = plt.subplots(figsize=(1.0 + 0.6 * len(tasks), 3.2))
-        x = np.arange(len(tasks))
-        err = np.array(
-            [[r - lo for r, lo in zip(rates, los, strict=True)], [hi - r for r, hi in zip(rates, his, strict=True)]]
-        )
-        ax.bar(x, rates, color="#4c72b0", yerr=np.clip(err, 0, None), capsize=3)
-        ax.set_xticks(x, labels)
-        ax.set_ylim(0, 1.05)
-        ax.set_xlabel("task")
-        ax.set_ylabel("success (95% Wilson)")
-        ax.set_title(title, fontsize=9)
-        fig.tight_layout()
-        fig.savefig(path, dpi=100)
-        plt.close(fig)
-        return "matplotlib"
-    from PIL import Image, ImageDraw
-
-    w, h, pad, bw = 60 + 40 * len(tasks), 240, 30, 24
-    img = Image.new("RGB", (w, h), "white")
-    d = ImageDraw.Draw(img)
-    d.text((5, 5), title, fill="black")
-    base = h - pad
-    scale = h - 2 * pad - 10
-    for i, (r, lo, hi) in enumerate(zip(rates, los, his, strict=True)):
-        x0 = pad + 40 * i
-        d.rectangle([x0, base - r * scale, x0 + bw, base], fill=(76, 114, 176))
-        cx = x0 + bw // 2
-        d.line([cx, base - hi * scale, cx, base - lo * scale], fill="black")
-        d.text((x0 + 6, base + 4), labels[i], fill="black")
-    d.line([pad - 4, base, w - 5, base], fill="black")
-    img.save(path)
-    return "pillow"
+    return ev.save_success_chart(
+        [f"{p['task_id']}" for p in tasks],
+        [p["success_rate"] or 0.0 for p in tasks],
+        [p["success_ci95"] for p in tasks],
+        f"{summary['suite']}: {summary['successes']}/{summary['episodes']} ({which})",
+        path,
+    )
 
 
 # ----------------------------------------------------------------------------------------------- the run
