@@ -194,8 +194,10 @@ class EvalConfig:
     latency_s: float | None = None
     # Slack, in control ticks, the controller adds to its delay estimate when it chooses the request step.
     request_margin_ticks: float = 1.0
-    # Fixed number of a chunk's actions run before the next request (never later than the latency allows).
-    execution_steps: int | None = None
+    # At most this many of a chunk's actions run before the next request (never later than the latency allows);
+    # None: as late as the latency allows. 4 (50 ms at 80 Hz) re-plans often enough for the bundled checkpoint's
+    # 16-action chunks: 94 / 100 against 78 / 100 as late as safe at 20 ms (docs/demo.md).
+    execution_steps: int | None = 4
     # Lowest playback speed when the delay is longer than a chunk covers at full speed (1.0: never slow down).
     min_speed: float = 0.25
     # Wrist history frames: "ticks" sends every env step's frame; "playback" one per policy step of playback (every
@@ -228,6 +230,8 @@ class EvalConfig:
             raise ValueError(f"video_scale: expected >= 1, got {self.video_scale}")
         if not 0.0 < self.min_speed <= 1.0:
             raise ValueError(f"min_speed: expected in (0, 1], got {self.min_speed}")
+        if self.execution_steps is not None and self.execution_steps < 1:
+            raise ValueError(f"execution_steps: expected >= 1 (or None: as late as safe), got {self.execution_steps}")
         if self.history_pace not in HISTORY_PACES:
             raise ValueError(f"history_pace: expected one of {HISTORY_PACES}, got {self.history_pace!r}")
 
@@ -794,7 +798,8 @@ def add_eval_arguments(p: argparse.ArgumentParser, episodes: int = 10) -> None:
         "--execution-steps",
         type=int,
         default=None,
-        help="request after at most this many actions of a chunk (default: as late as safe)",
+        help="request after at most this many actions of a chunk, or earlier when the latency needs it (default 4; "
+        "0 = as late as the latency allows)",
     )
     p.add_argument(
         "--min-speed",
@@ -835,7 +840,7 @@ def config_from_args(a: argparse.Namespace) -> EvalConfig:
         crossfade_steps=a.crossfade_steps,
         latency_s=None if a.latency_ms is None else a.latency_ms / 1e3,
         request_margin_ticks=a.request_margin_ticks,
-        execution_steps=a.execution_steps,
+        execution_steps=a.execution_steps or None,
         min_speed=a.min_speed,
         history_pace=a.history_pace,
         size=a.size,

@@ -257,7 +257,7 @@ def evaluate_suite(
     if int(md.action_dim) != 7:
         raise ValueError(f"the served model's action_dim is {md.action_dim}, LIBERO takes 7 (OSC_POSE delta + gripper)")
     limit = MAX_STEPS[suite] if max_steps is None else int(max_steps)
-    cfg = cfg or ev.EvalConfig(env=f"libero/{suite}", episodes=1)
+    cfg = cfg or ev.EvalConfig(env=f"libero/{suite}", episodes=1, execution_steps=None)  # lockstep: the horizon
     from dataclasses import replace
 
     cfg = replace(cfg, env=f"libero/{suite}", max_steps=limit)

@@ -85,6 +85,9 @@ def test_the_built_in_recipe_loads_and_bad_recipes_name_the_problem(tmp_path):
     r = rc.load_recipe("metaworld-pick-place")
     assert [s.name for s in r.stages] == ["vision", "state", "all-data"] and r.total_steps == 27000
     assert r.base["augment_shift_px"] == 4
+    # 16-action chunks in every stage (200 ms at 80 Hz: the horizon measured against latency in docs/demo.md)
+    cfgs = rc.stage_configs(r, tmp_path / "d", tmp_path / "o")
+    assert [c.model["action_head"]["action_horizon"] for c in cfgs] == [16, 16, 16]
     with pytest.raises(ValueError, match="built-in recipe name .*metaworld-pick-place"):
         rc.load_recipe("nope")
     bad = tmp_path / "bad.json"

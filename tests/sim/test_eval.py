@@ -214,6 +214,33 @@ def test_every_frame_reaches_the_server_once_in_order(server):
 
 
 @needs_ckpt
+def test_chunks_are_replanned_every_4_actions_by_default_not_as_late_as_safe(server):
+    """The bundled checkpoint's 16-action chunk at 20 ms would be played ~10 actions open loop as late as safe (78 /
+    100 on layouts 100-199 against 94 / 100 re-planning every 4; docs/demo.md): the default re-plans every 4."""
+    from w2vla_client import W2VLAClient
+    from w2vla_sim.envs import make_env
+
+    assert ev.EvalConfig().execution_steps == 4
+    assert ev.config_from_args(ev.build_parser().parse_args(["--execution-steps", "0"])).execution_steps is None
+    with pytest.raises(ValueError, match="execution_steps: expected >= 1"):
+        ev.EvalConfig(execution_steps=-1)
+    env = make_env(ev.DEFAULT_ENV, size=64, max_episode_steps=48)
+    played = {}
+    try:
+        with W2VLAClient(server.grpc_address, timeout_s=30.0) as client:
+            client.connect()
+            assert client.metadata.action_horizon == 16
+            for name, steps in (("default", 4), ("as late as safe", None)):
+                cfg = ev.EvalConfig(episodes=1, max_steps=48, latency_s=0.02, execution_steps=steps)
+                res, _, _ = ev.run_episode(env, client, seed=3, cfg=cfg)
+                played[name] = res.steps / res.chunks
+    finally:
+        env.close()
+    # 20 ms is 1.6 ticks: a request every 4 actions, a chunk replacing the last after 4-6 of them
+    assert played["default"] <= 6.0 < played["as late as safe"], played
+
+
+@needs_ckpt
 def test_cli_prints_episode_lines_then_one_json_line(server):
     out = io.StringIO()
     with redirect_stdout(out):
