@@ -30,8 +30,9 @@ DEFAULT_ENV = "metaworld/pick-place-v3"
 ALOHA_NAMES = ("aloha/transfer-cube", "aloha/insertion")
 LIBERO_SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10")  # 10 tasks each
 LIBERO_NAMES = tuple(f"libero/{s}/{i}" for s in LIBERO_SUITES for i in range(10))
-# Used when metaworld is not installed (for listing and hints only).
-_MW_FALLBACK = (
+# Meta-World's MT10 set (metaworld.env_dict.MT10_V3, in its order; w2vla_sim.mt10 evaluates it). Also the task list
+# used when metaworld is not installed (for listing and hints only).
+MT10_TASKS = (
     "reach-v3",
     "push-v3",
     "pick-place-v3",
@@ -51,7 +52,7 @@ def _metaworld_tasks() -> list[str]:
 
         return task_names()
     except ImportError:
-        return list(_MW_FALLBACK)
+        return list(MT10_TASKS)
 
 
 def list_envs() -> list[str]:

@@ -37,23 +37,11 @@ from typing import Any
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from w2vla_sim import eval as ev
+from w2vla_sim.envs import MT10_TASKS  # metaworld.env_dict.MT10_V3's keys, in its order (tested)
 
 log = logging.getLogger("w2vla_sim.mt10")
 
 SUITE = "mt10"
-# metaworld.env_dict.MT10_V3's keys, in its order (Meta-World 3.1; a test checks them against the package).
-MT10_TASKS: tuple[str, ...] = (
-    "reach-v3",
-    "push-v3",
-    "pick-place-v3",
-    "door-open-v3",
-    "drawer-open-v3",
-    "drawer-close-v3",
-    "button-press-topdown-v3",
-    "peg-insert-side-v3",
-    "window-open-v3",
-    "window-close-v3",
-)
 
 
 def env_names(tasks: Sequence[str] = MT10_TASKS) -> list[str]:
