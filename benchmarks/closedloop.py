@@ -27,6 +27,7 @@ import contextlib
 import json
 import os
 import platform
+import signal
 import subprocess
 import sys
 import time
@@ -42,16 +43,22 @@ CONDITIONS = ("quiet", "hog")
 def hogs(k: int) -> Iterator[list[subprocess.Popen]]:
     """`k` busy-loop processes for the duration of the block (killed, and reaped, after it)."""
     procs = [
-        subprocess.Popen([sys.executable, "-c", HOG], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
+        subprocess.Popen(
+            [sys.executable, "-c", HOG], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, start_new_session=True
+        )
         for _ in range(k)
     ]
     try:
         yield procs
     finally:
+        # os.kill, not Popen.kill: Popen skips the signal when it believes the child gone (e.g. when the calling
+        # process ignores SIGCHLD, as some libraries set it), and a hog left running would load everything after.
         for p in procs:
-            p.kill()
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(p.pid, signal.SIGKILL)
         for p in procs:
-            p.wait()
+            with contextlib.suppress(ChildProcessError, subprocess.TimeoutExpired):
+                p.wait(timeout=10)
 
 
 def run_demo(a: argparse.Namespace, extra: Sequence[str]) -> dict:

@@ -26,9 +26,17 @@ def closedloop():
 
 
 def test_hogs_run_while_the_block_runs_and_are_reaped_after(closedloop):
+
+    def alive(pid: int) -> bool:
+        try:
+            with open(f"/proc/{pid}/stat") as f:
+                return f.read().split(") ")[-1][0] not in "ZX"  # a zombie is dead
+        except FileNotFoundError:
+            return False
+
     with closedloop.hogs(2) as procs:
-        assert len(procs) == 2 and all(p.poll() is None for p in procs)
-    assert all(p.returncode is not None for p in procs)
+        assert len(procs) == 2 and all(alive(p.pid) for p in procs)
+    assert not any(alive(p.pid) for p in procs), [p.pid for p in procs]
 
 
 @pytest.mark.parametrize(
