@@ -35,7 +35,17 @@ from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-HOG = "while True:\n    pass\n"
+# A hog runs under the normal scheduler whatever its parent's policy: a busy loop that inherited SCHED_FIFO (a
+# real-time control loop in the same process sets it) would never yield its core, not even to the process that kills it.
+HOG = "import os\nos.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))\nwhile True:\n    pass\n"
+
+
+def _normal_scheduler() -> None:
+    """The demo child under the normal scheduler and on every CPU, as a robot-side process would start."""
+    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    os.sched_setaffinity(0, range(os.cpu_count() or 1))
+
+
 CONDITIONS = ("quiet", "hog")
 
 
@@ -69,7 +79,7 @@ def run_demo(a: argparse.Namespace, extra: Sequence[str]) -> dict:
         cmd += ["--ckpt", a.ckpt]
     cmd += list(extra)
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-    p = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd=ROOT)
+    p = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd=ROOT, preexec_fn=_normal_scheduler)
     lines = [ln for ln in p.stdout.splitlines() if ln.startswith("{")]
     if p.returncode != 0 or not lines:
         raise RuntimeError(f"w2vla-demo exited {p.returncode}: {(p.stderr or p.stdout)[-2000:]}")

@@ -34,8 +34,17 @@ def test_hogs_run_while_the_block_runs_and_are_reaped_after(closedloop):
         except FileNotFoundError:
             return False
 
+    import os
+    import time
+
     with closedloop.hogs(2) as procs:
         assert len(procs) == 2 and all(alive(p.pid) for p in procs)
+        # under the normal scheduler even when this process runs SCHED_FIFO (a hog that inherited a real-time
+        # policy would never yield its core)
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and any(os.sched_getscheduler(p.pid) != os.SCHED_OTHER for p in procs):
+            time.sleep(0.05)
+        assert all(os.sched_getscheduler(p.pid) == os.SCHED_OTHER for p in procs)
     assert not any(alive(p.pid) for p in procs), [p.pid for p in procs]
 
 
