@@ -13,6 +13,9 @@ from pathlib import Path
 import pytest
 
 SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "load.py"
+# The server it spawns serves the bundled checkpoint when there is one (else the tiny preset's 8-action chunks).
+_BUNDLED = Path(__file__).resolve().parents[2] / "w2vla_sim" / "assets" / "tiny" / "config.json"
+HORIZON = json.loads(_BUNDLED.read_text())["model"]["action_head"]["action_horizon"] if _BUNDLED.is_file() else 8
 
 
 @pytest.fixture(scope="module")
@@ -46,7 +49,7 @@ def test_two_runs_report_latency_misses_throughput_and_batches(load, capsys):
         assert lat["p50"] <= lat["p90"] <= lat["p99"]
         assert 0 <= r["deadline_misses"] <= r["requests"] and 0 <= r["miss_rate"] <= 1
         assert _fin(r["throughput_rps"]) and r["throughput_rps"] > 0
-        assert r["actions_per_s"] == pytest.approx(r["throughput_rps"] * 8, rel=1e-2)  # tiny: 8-action chunks
+        assert r["actions_per_s"] == pytest.approx(r["throughput_rps"] * HORIZON, rel=1e-2)  # actions per chunk
         assert 1 <= r["mean_batch_size"] <= r["robots"]
         assert len(r["per_robot"]) == r["robots"]
         assert sum(p["requests"] for p in r["per_robot"]) == r["requests"]

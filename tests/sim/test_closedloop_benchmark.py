@@ -6,12 +6,14 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 
+os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is first imported in this process (the tests after need it)
 pytest.importorskip("metaworld")
 
 SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "closedloop.py"
