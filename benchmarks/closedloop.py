@@ -61,8 +61,7 @@ def hogs(k: int) -> Iterator[list[subprocess.Popen]]:
     try:
         yield procs
     finally:
-        # os.kill, not Popen.kill: Popen skips the signal when it believes the child gone (e.g. when the calling
-        # process ignores SIGCHLD, as some libraries set it), and a hog left running would load everything after.
+        # SIGKILL each, then reap with a bound: a hog left running would load everything after the benchmark.
         for p in procs:
             with contextlib.suppress(ProcessLookupError):
                 os.kill(p.pid, signal.SIGKILL)
