@@ -21,6 +21,10 @@ from dataclasses import dataclass, field
 from typing import Any
 
 ROLE_NAMES = ("pad", "visual", "template", "instruction", "latent", "cot")
+# What the Q-Former adapter turns into the action head's wrist tokens (W2VLAConfig.wrist_context): the paper's
+# predicted future latents G(E(history), S_t), the current latents E(history) (the "copy current" ablation, no
+# predictor) or nothing (no wrist tokens in the action head's context; with vlm_sees_wrist false, no wrist view).
+WRIST_CONTEXTS = ("predicted", "current", "none")
 NORM_MODES = ("min_max", "q99", "mean_std", "binary", "identity")
 
 
@@ -340,6 +344,9 @@ class W2VLAConfig:
     wrist_views: tuple[str, ...] = ("wrist",)
     # Show the current wrist frame(s) to the VLM too (official vlm_include_wrist_view: true; docs/official/model.md).
     vlm_sees_wrist: bool = True
+    # Source of the action head's wrist tokens, one of WRIST_CONTEXTS ("predicted" is the paper's model; the others
+    # are its ablations and train without the future-wrist loss, so they need loss.lambda_wrist 0).
+    wrist_context: str = "predicted"
     # Wrist frames per history clip h (and per future target clip).
     history_len: int = 8
     # Stride between history frames in control steps (RoboTwin: 2).
@@ -370,6 +377,13 @@ class W2VLAConfig:
             f"a positive multiple of tubelet_size = {self.wrist_encoder.tubelet_size}",
         )
         _check(self.history_stride >= 1, "history_stride", self.history_stride, ">= 1")
+        _check(self.wrist_context in WRIST_CONTEXTS, "wrist_context", self.wrist_context, f"one of {WRIST_CONTEXTS}")
+        _check(
+            self.wrist_context == "predicted" or self.loss.lambda_wrist == 0,
+            "loss.lambda_wrist",
+            self.loss.lambda_wrist,
+            f"0 with wrist_context={self.wrist_context!r} (no predictor output to supervise)",
+        )
         _check(
             self.wrist_encoder.embed_dim % self.adapter.num_heads == 0,
             "adapter.num_heads",

@@ -53,9 +53,9 @@ class Encoded:
     h_act: torch.Tensor  # (B, L_act, d) visual + instruction + latent states, compacted
     h_act_mask: torch.Tensor  # (B, L_act) bool, True = real position
     h_act_positions: torch.Tensor  # (B, L_act) long, sequence index of each kept state (-1 = padding)
-    wrist_hist: torch.Tensor  # (B, T', V*N, D_w) encoded history
-    predicted: torch.Tensor  # (B, T', V*N, D_w) Z_hat_fut
-    wrist_context: torch.Tensor  # (B, M, d) C_w
+    wrist_hist: torch.Tensor | None  # (B, T', V*N, D_w) encoded history; None with wrist_context "none"
+    predicted: torch.Tensor | None  # (B, T', V*N, D_w) Z_hat_fut; None unless wrist_context is "predicted"
+    wrist_context: torch.Tensor  # (B, M, d) C_w; M = 0 with wrist_context "none"
     context: torch.Tensor  # (B, L_act + M, d) C_t
     context_mask: torch.Tensor  # (B, L_act + M) bool
 
@@ -175,12 +175,20 @@ class W2VLA(nn.Module):
         h_act, h_mask, h_pos = select_positions(hidden, prompt.role_mask(*ACTION_CONTEXT_ROLES))
         if mark:
             mark("vlm")
-        if wrist_hist is None:
+        source = cfg.wrist_context
+        if wrist_hist is None and source != "none":
             wrist_hist = self.encode_wrist(batch.wrist_history)  # (B, T', V*N, D_w)
         if mark:
             mark("wrist_encoder")
-        predicted = self.predictor(wrist_hist, latents)  # (B, T', V*N, D_w)
-        wrist_ctx = self.adapter(predicted)  # (B, M, d); the adapter detaches its input
+        predicted = None
+        if source == "predicted":
+            predicted = self.predictor(wrist_hist, latents)  # (B, T', V*N, D_w)
+            wrist_ctx = self.adapter(predicted)  # (B, M, d); the adapter detaches its input
+        elif source == "current":  # ablation: the adapter reads the current latents, no predictor
+            wrist_ctx = self.adapter(wrist_hist)
+        else:  # ablation: no wrist tokens in C_t
+            wrist_ctx = h_act.new_zeros(b, 0, h_act.shape[-1])
+            wrist_hist = None
         context = torch.cat([h_act, wrist_ctx], dim=1)  # (B, L_act + M, d) C_t
         mask = torch.cat([h_mask, torch.ones(wrist_ctx.shape[:2], dtype=torch.bool, device=h_mask.device)], dim=1)
         if mark:
@@ -252,8 +260,10 @@ class W2VLA(nn.Module):
         batch.validate(self.cfg, training=True)
         lc = self.cfg.loss
         use_cot = lc.lambda_cot > 0 and batch.cot is not None and any(batch.cot)
-        use_wrist = lc.lambda_wrist > 0
-        if wrist_latents is None:
+        use_wrist = lc.lambda_wrist > 0  # 0 unless wrist_context is "predicted" (W2VLAConfig checks it)
+        if self.cfg.wrist_context == "none":
+            hist, future = None, None  # no wrist latents are needed: the encoder does not run
+        elif wrist_latents is None:
             hist, future = self.wrist_latents(batch, use_wrist)
         else:
             hist, future = wrist_latents(self.wrist_encoder, use_wrist)

@@ -759,13 +759,18 @@ def build_parser(prog: str = "w2vla-eval") -> argparse.ArgumentParser:
         epilog="LIBERO's official protocol: w2vla-eval --suite SUITE --out DIR [--tasks ...] [--trials N] [--resume] "
         "(w2vla-eval --suite libero_spatial --help; the [libero] extra).",
     )
+    add_client_arguments(p)
+    add_eval_arguments(p)
+    p.add_argument("--log-level", default="WARNING")
+    return p
+
+
+def add_client_arguments(p: argparse.ArgumentParser) -> None:
+    """The flags that reach a running server: --server, --transport, --token, --timeout-s (every suite's CLI)."""
     p.add_argument("--server", default="127.0.0.1:50051", help="HOST:PORT (or a grpc:// / http:// URL)")
     p.add_argument("--transport", choices=("grpc", "http", "zenoh"), default=None, help="default: from --server")
     p.add_argument("--token", default=os.environ.get("W2VLA_TOKEN"), help="bearer token (default $W2VLA_TOKEN)")
     p.add_argument("--timeout-s", type=float, default=30.0, help="deadline of each client call (default 30)")
-    add_eval_arguments(p)
-    p.add_argument("--log-level", default="WARNING")
-    return p
 
 
 def add_eval_arguments(p: argparse.ArgumentParser, episodes: int = 10) -> None:

@@ -192,10 +192,7 @@ def build_parser(prog: str = "w2vla-eval") -> argparse.ArgumentParser:
     p.add_argument("--suite", required=True, choices=(SUITE,))
     p.add_argument("--tasks", default=None, help="comma-separated MT10 indices or names (default: all ten)")
     p.add_argument("--out", required=True, help="results directory (episodes/<task>.jsonl, summary.json, success.png)")
-    p.add_argument("--server", default="127.0.0.1:50051", help="HOST:PORT (or a grpc:// / http:// URL)")
-    p.add_argument("--transport", choices=("grpc", "http", "zenoh"), default=None, help="default: from --server")
-    p.add_argument("--token", default=os.environ.get("W2VLA_TOKEN"), help="bearer token (default $W2VLA_TOKEN)")
-    p.add_argument("--timeout-s", type=float, default=30.0, help="deadline of each client call (default 30)")
+    ev.add_client_arguments(p)
     ev.add_eval_arguments(p, episodes=50)
     p.add_argument("--log-level", default="WARNING")
     return p

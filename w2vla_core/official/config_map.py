@@ -415,6 +415,11 @@ def official_from_config(
             f"main_views/wrist_views: the official frameworks take 1 main view and 1 or 2 wrist "
             f"views, got {cfg.main_views} / {cfg.wrist_views}"
         )
+    if cfg.wrist_context != "predicted":
+        raise OfficialConfigError(
+            f"wrist_context: the official frameworks feed the adapter the predicted future latents "
+            f"('predicted'), got the ablation {cfg.wrist_context!r}"
+        )
     we, pr, ad, ah, vl = cfg.wrist_encoder, cfg.predictor, cfg.adapter, cfg.action_head, cfg.vlm
     if pr.width != we.embed_dim:
         raise OfficialConfigError(
