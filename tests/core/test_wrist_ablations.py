@@ -99,3 +99,14 @@ def test_ablations_are_refused_by_the_official_export_and_the_wrist_evaluation()
         official_from_config(model.cfg, base_vlm="Qwen/Qwen3-VL-4B-Instruct")
     with pytest.raises(ValueError, match="wrist_context 'predicted', got 'current'"):
         evaluate_wrist(model, [object()])
+
+
+def test_an_ablation_checkpoint_loads_back_as_the_same_arm(tmp_path):
+    from w2vla_core.checkpoint import load_checkpoint, save_checkpoint
+
+    model = _model("none", vlm_sees_wrist=False).eval()
+    batch = random_batch(model.cfg, 2, training=False)
+    save_checkpoint(model, tmp_path / "ckpt")
+    loaded = load_checkpoint(tmp_path / "ckpt").model
+    assert loaded.cfg.wrist_context == "none" and loaded.cfg.vlm_views == ("main",)
+    assert torch.equal(_chunk(model, batch), _chunk(loaded, batch))
