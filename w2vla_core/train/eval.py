@@ -46,7 +46,9 @@ def evaluate_wrist(
     """
     source = model.cfg.wrist_context
     if source != "predicted":
-        raise ValueError(f"evaluate_wrist: expected a model with wrist_context 'predicted', got {source!r} (no predictor)")
+        raise ValueError(
+            f"evaluate_wrist: expected a model with wrist_context 'predicted', got {source!r} (no predictor)"
+        )
     n = len(dataset)
     if n == 0:
         raise ValueError("evaluate_wrist: expected a non-empty dataset")
