@@ -35,13 +35,12 @@ from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-# A hog runs under the normal scheduler whatever its parent's policy: a busy loop that inherited SCHED_FIFO (a
-# real-time control loop in the same process sets it) would never yield its core, not even to the process that kills it.
-HOG = "import os\nos.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))\nwhile True:\n    pass\n"
+HOG = "while True:\n    pass\n"
 
 
 def _normal_scheduler() -> None:
-    """The demo child under the normal scheduler and on every CPU, as a robot-side process would start."""
+    """A child (a hog, the demo) under the normal scheduler and on every CPU, whatever its parent's policy: a busy
+    loop that inherited SCHED_FIFO would never yield its core, not even to the process that kills it."""
     os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     os.sched_setaffinity(0, range(os.cpu_count() or 1))
 
@@ -54,7 +53,11 @@ def hogs(k: int) -> Iterator[list[subprocess.Popen]]:
     """`k` busy-loop processes for the duration of the block (killed, and reaped, after it)."""
     procs = [
         subprocess.Popen(
-            [sys.executable, "-c", HOG], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, start_new_session=True
+            [sys.executable, "-c", HOG],
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.DEVNULL,
+            start_new_session=True,
+            preexec_fn=_normal_scheduler,
         )
         for _ in range(k)
     ]

@@ -9,6 +9,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -35,9 +36,6 @@ def test_hogs_run_while_the_block_runs_and_are_reaped_after(closedloop):
                 return f.read().split(") ")[-1][0] not in "ZX"  # a zombie is dead
         except FileNotFoundError:
             return False
-
-    import os
-    import time
 
     with closedloop.hogs(2) as procs:
         assert len(procs) == 2 and all(alive(p.pid) for p in procs)
