@@ -286,11 +286,16 @@ def test_stop_finishes_in_flight_queries():
 def test_a_service_never_stopped_does_not_keep_the_process_alive(tmp_path):
     """Python joins non-daemon threads before atexit handlers run: the service must start none (a test server that
     is stopped at exit hung the suite when a zenoh callback queryable, which runs callbacks on a non-daemon thread
-    of zenoh's, replaced the FIFO channel for a while)."""
+    of zenoh's, replaced the FIFO channel for a while). Nor may it abort the exit: a daemon worker still blocked in
+    zenoh's native recv() when finalization closes the session is killed inside zenoh's frames ("FATAL: exception
+    not rethrown", rc -6, under CPU load), so the service stops itself from atexit, before finalization. The
+    child's own atexit hook, registered first and so run last, sees the workers finished."""
     script = tmp_path / "leak.py"
     script.write_text(
+        "import atexit\n"
         "from support import FakeEngine\n"
         "from w2vla_server.transports.zenoh_service import serve_zenoh\n"
+        "atexit.register(lambda: print('workers alive at exit:', sum(t.is_alive() for t in h._workers), flush=True))\n"
         "h = serve_zenoh(FakeEngine(), ['tcp/127.0.0.1:0'], 'leak/w2vla')\n"
         "print('serving', flush=True)\n"
     )
@@ -303,3 +308,4 @@ def test_a_service_never_stopped_does_not_keep_the_process_alive(tmp_path):
         env={**os.environ, "PYTHONPATH": tests_dir},
     )
     assert r.returncode == 0 and "serving" in r.stdout, r.stderr[-2000:]
+    assert "workers alive at exit: 0" in r.stdout, r.stdout

@@ -27,14 +27,14 @@ id), encoding `application/protobuf;w2vla.v1.Error`. With a token, each query mu
 `Bearer <token>` (or the bare token). An optional selector parameter bounds one act call:
 `w2vla/act?timeout_s=0.5`.
 
-Threads: one queryable on `<prefix>/**` with zenoh's FIFO channel (zenoh's own threads only enqueue), served by
-a pool of our own worker threads (`workers`, default 16) that all take from it. A worker answers its query itself,
+Threads: one queryable on `<prefix>/**` with zenoh's FIFO channel (zenoh's own threads only enqueue), served by a
+pool of our own worker threads (`workers`, default 16) that all take from it. A worker answers its query itself,
 blocking on `engine.act` for `act` (inference runs on the engine's worker; concurrent robots are batched there),
-so zenoh's threads never wait for inference. No asyncio loop here: each extra thread hop measured ~0.1 ms on this
-machine (callback 0.20-0.26 ms, FIFO + own thread 0.31-0.33 ms, + an asyncio loop hop 0.40-0.43 ms, 301 KB raw
-queries). Every query is dropped (`with query:`) as soon as it is answered, which is what finalizes the reply for
-the querier (zenoh-python's `Query.drop` docstring: finalization waits for the drop, and Python finalizers are not
-reliable; without it `get` waits for its timeout).
+so zenoh's threads never wait for inference. A service never stopped stops itself from an atexit hook. No asyncio
+loop here: each extra thread hop measured ~0.1 ms on this machine (callback 0.20-0.26 ms, FIFO + own thread
+0.31-0.33 ms, + an asyncio loop hop 0.40-0.43 ms, 301 KB raw queries). Every query is dropped (`with query:`) as
+soon as it is answered, which is what finalizes the reply for the querier (zenoh-python's `Query.drop` docstring:
+finalization waits for the drop, and Python finalizers are not reliable; without it `get` waits for its timeout).
 
 Network: peer mode, listening only on the `listen` endpoints (`tcp/127.0.0.1:0` picks a free port, reported by
 `handle.port`), multicast and gossip scouting off unless asked: robots connect to an explicit endpoint.
@@ -46,6 +46,7 @@ explicit ShmProvider is used server-side. Pass `shm=False` to turn it off (e.g. 
 
 from __future__ import annotations
 
+import atexit
 import json
 import logging
 import re
@@ -154,6 +155,10 @@ class ZenohHandle:
         ]
         for t in self._workers:
             t.start()
+        # A service never stopped is stopped at exit: atexit runs before the interpreter finalizes, and a worker
+        # still blocked in zenoh's native recv() when finalization tears the session down aborts the process
+        # ("FATAL: exception not rethrown") as the thread is killed inside zenoh's Rust frames.
+        atexit.register(self._stop_at_exit)
 
     @property
     def url(self) -> str:
@@ -294,10 +299,14 @@ class ZenohHandle:
             errlog.client_error("zenoh error reply on %s not delivered (querier gone)", self.prefix)
 
     # ------------------------------------------------------------------ lifecycle
+    def _stop_at_exit(self) -> None:
+        self.stop(1.0)
+
     def stop(self, timeout_s: float = 5.0) -> None:
         if self._stopped:
             return
         self._stopped = True
+        atexit.unregister(self._stop_at_exit)
         self._draining = True
         deadline = time.monotonic() + timeout_s
         while self._inflight and time.monotonic() < deadline:
