@@ -270,6 +270,10 @@ class ActionHeadConfig:
     num_inference_steps: int = 4
     # Copies of each sample with fresh noise/tau in the action loss (official and starVLA: 8; docs/official/model.md).
     repeated_diffusion_steps: int = 8
+    # Training-time action conditioning: each training chunk starts with d ~ U{0..prefix_max_delay} clean
+    # ground-truth actions (inputs with their own timestep, no loss), so at inference the head continues the actions
+    # a robot commits to during the round trip (RTC mode "prefix"). 0 = off: the paper's and starVLA's training.
+    prefix_max_delay: int = 0
 
     def __post_init__(self) -> None:
         _check(
@@ -286,6 +290,12 @@ class ActionHeadConfig:
             f"in [1, {self.max_seq_len}]",
         )
         _check(self.num_inference_steps >= 1, "action_head.num_inference_steps", self.num_inference_steps, ">= 1")
+        _check(
+            0 <= self.prefix_max_delay < self.action_horizon,
+            "action_head.prefix_max_delay",
+            self.prefix_max_delay,
+            f"in [0, action_horizon - 1 = {self.action_horizon - 1}]",
+        )
         _check(0.0 < self.noise_s <= 1.0, "action_head.noise_s", self.noise_s, "in (0, 1]")
         _check(
             self.repeated_diffusion_steps >= 1,

@@ -82,6 +82,7 @@ log = logging.getLogger("w2vla_sim.eval")
 DEFAULT_ENV = "metaworld/pick-place-v3"
 DEFAULT_MAX_STEPS = 500
 BLENDS = ("crossfade", "rtc", "none")
+RTC_MODES = ("vjp", "jacobian_free", "prefix")  # the server's, less "off" (that is --blend crossfade / none)
 HISTORY_PACES = ("playback", "ticks")
 
 
@@ -189,6 +190,8 @@ class EvalConfig:
     exclude_layouts: tuple[str, ...] = ()
     max_steps: int = DEFAULT_MAX_STEPS
     blend: str = "crossfade"
+    # With blend "rtc": how the server makes the new chunk continue the old one (`RTCRequest.mode`).
+    rtc_mode: str = "vjp"
     crossfade_steps: float | None = None
     # Fixed simulated latency per chunk request in seconds; None = the measured wall round trip.
     latency_s: float | None = None
@@ -222,6 +225,8 @@ class EvalConfig:
             raise ValueError(f"max_steps: expected >= 1, got {self.max_steps}")
         if self.blend not in BLENDS:
             raise ValueError(f"blend: expected one of {BLENDS}, got {self.blend!r}")
+        if self.rtc_mode not in RTC_MODES:
+            raise ValueError(f"rtc_mode: expected one of {RTC_MODES}, got {self.rtc_mode!r}")
         if self.latency_s is not None and self.latency_s < 0:
             raise ValueError(f"latency: expected >= 0 s, got {self.latency_s}")
         if self.resume and not self.results:
@@ -423,6 +428,7 @@ def run_episode(
         control_hz=hz,
         get_observation=feeder.take,
         blend=cfg.blend,
+        rtc_mode=cfg.rtc_mode,
         crossfade_steps=cfg.crossfade_steps,
         step_dims=_step_dims(spec.action_names),
         execution_steps=cfg.execution_steps,
@@ -550,6 +556,8 @@ def evaluate(
         "execution_steps": cfg.execution_steps,
         "image_size": size,
     }
+    if cfg.blend == "rtc":
+        run_id["rtc_mode"] = cfg.rtc_mode
     done, out = _open_results(cfg, run_id)
     video = VideoWriter(cfg.video, spec.fps, cfg.video_scale) if cfg.video else None
     results: list[EpisodeResult] = []
@@ -625,7 +633,7 @@ def evaluate(
         "request_errors": sum(r.request_errors for r in results),
         "control_hz": spec.fps,
         "action_horizon": md.action_horizon,
-        "blend": cfg.blend,
+        "blend": cfg.blend if cfg.blend != "rtc" else f"rtc ({cfg.rtc_mode})",
         "latency": "measured" if cfg.latency_s is None else f"fixed {cfg.latency_s * 1e3:g} ms",
         "sim_speed": _r(steps_total / spec.fps / wall, 3),
         "wall_s": round(wall, 1),
@@ -786,6 +794,13 @@ def add_eval_arguments(p: argparse.ArgumentParser, episodes: int = 10) -> None:
     )
     p.add_argument("--max-steps", type=int, default=DEFAULT_MAX_STEPS, help="step limit per episode (default 500)")
     p.add_argument("--blend", choices=BLENDS, default="crossfade", help="chunk switching (default crossfade)")
+    p.add_argument(
+        "--rtc-mode",
+        choices=RTC_MODES,
+        default="vjp",
+        help='with --blend rtc: "vjp" / "jacobian_free" guidance, or "prefix" (a head trained with '
+        "action_head.prefix_max_delay continues the committed actions; default vjp)",
+    )
     p.add_argument("--crossfade-steps", type=float, default=None, help="crossfade length in policy steps")
     p.add_argument(
         "--latency-ms",
@@ -842,6 +857,7 @@ def config_from_args(a: argparse.Namespace) -> EvalConfig:
         exclude_layouts=tuple(a.exclude_layouts),
         max_steps=a.max_steps,
         blend=a.blend,
+        rtc_mode=a.rtc_mode,
         crossfade_steps=a.crossfade_steps,
         latency_s=None if a.latency_ms is None else a.latency_ms / 1e3,
         request_margin_ticks=a.request_margin_ticks,

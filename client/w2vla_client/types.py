@@ -28,7 +28,8 @@ class RTCRequest:
     executed_steps: int
     # start_step of the previous chunk d and s refer to.
     prev_chunk_start_step: int
-    # "vjp" (exact guidance, default), "jacobian_free", or "off".
+    # "vjp" (exact guidance, default), "jacobian_free", "prefix" (the first d actions are given to the action head
+    # clean: a head trained with action_head.prefix_max_delay >= d continues them), or "off".
     mode: str = "vjp"
     # Clip on the guidance weight; 0 = the server's default.
     max_guidance: float = 0.0

@@ -150,3 +150,17 @@ def test_engine_rtc_end_to_end():
         assert again.start_step == 2
     finally:
         eng.close()
+
+
+def test_engine_prefix_mode_starts_the_new_chunk_with_the_committed_actions():
+    eng = Engine(tiny_model(0), ServerConfig(seed=7, max_wait_ms=0)).start()
+    try:
+        md = eng.metadata
+        sid = eng.create_session().session_id
+        c0 = eng.act(make_observation(md, sid, 0))
+        d, s = 3, 2
+        c1 = eng.act(make_observation(md, sid, 1, rtc=RTCRequest(d, s, 0, mode="prefix")))
+        # the d actions the robot plays from the old chunk during the round trip lead the new one, unchanged
+        np.testing.assert_allclose(c1.actions[:d], c0.actions[s : s + d], rtol=1e-5, atol=1e-5)
+    finally:
+        eng.close()

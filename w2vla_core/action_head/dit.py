@@ -25,6 +25,10 @@ Sub-module names mirror the diffusers/starVLA state-dict keys (``timestep_encode
 ``transformer_blocks.{i}.norm1.linear``, ``attn1.to_q/to_k/to_v/to_out.0``, ``ff.net.0.proj``, ``ff.net.2``,
 ``proj_out_1``, ``proj_out_2``), so a starVLA ``action_model.model.*`` state dict loads with ``load_state_dict``.
 
+Per-token timesteps: ``timestep_bucket`` may be ``(B, N)``, one bucket per token, for a chunk whose first actions
+are given clean (training-time action conditioning, :mod:`w2vla_core.action_head.flow_head`). The adaLN and output
+modulations are then computed per token; a ``(B,)`` bucket is the GR00T / starVLA DiT exactly.
+
 Context masking: ``context_mask`` is a bool ``(B, L)`` tensor with **True = attend**. Masked keys are excluded
 from the softmax, so the result is identical to deleting those context tokens. A row with no True entry
 (attention over an empty set) is defined as a zero attention read-out: the cross-attention sub-layer then adds
@@ -56,12 +60,13 @@ def timestep_sinusoid(
     """Sinusoidal features of (integer) timesteps, diffusers ``Timesteps(dim, True, 1)`` semantics.
 
     Frequencies ``exp(-ln(max_period) * j / (dim/2 - 1))`` for ``j = 0..dim/2-1`` (``downscale_freq_shift=1``),
-    output ``[cos, sin]`` (``flip_sin_to_cos=True``). Returns float32 ``(B, dim)``.
+    output ``[cos, sin]`` (``flip_sin_to_cos=True``). Returns float32 ``(B, dim)`` (``(B, N, dim)`` for per-token
+    timesteps ``(B, N)``).
     """
     half = dim // 2
     exponent = -math.log(max_period) * torch.arange(half, dtype=torch.float32, device=timesteps.device) / (half - 1)
-    args = timesteps.float()[:, None] * torch.exp(exponent)[None, :]  # (B, half)
-    emb = torch.cat([torch.cos(args), torch.sin(args)], dim=-1)  # (B, 2 * half)
+    args = timesteps.float()[..., None] * torch.exp(exponent)  # (B, half) or (B, N, half)
+    emb = torch.cat([torch.cos(args), torch.sin(args)], dim=-1)  # (..., 2 * half)
     if dim % 2 == 1:
         emb = F.pad(emb, (0, 1))
     return emb
@@ -80,7 +85,7 @@ class _TimestepEmbedder(nn.Module):
 
 
 class TimestepEncoder(nn.Module):
-    """Integer bucket ``(B,)`` -> timestep embedding ``(B, D)``."""
+    """Integer bucket ``(B,)`` -> timestep embedding ``(B, D)``; per-token buckets ``(B, N)`` -> ``(B, N, D)``."""
 
     def __init__(self, dim: int) -> None:
         super().__init__()
@@ -88,12 +93,18 @@ class TimestepEncoder(nn.Module):
 
     def forward(self, timesteps: torch.Tensor) -> torch.Tensor:
         dtype = self.timestep_embedder.linear_1.weight.dtype
-        feats = timestep_sinusoid(timesteps).to(dtype)  # (B, 256)
-        return self.timestep_embedder(feats)  # (B, D)
+        feats = timestep_sinusoid(timesteps).to(dtype)  # (B, 256) or (B, N, 256)
+        return self.timestep_embedder(feats)  # (B, D) or (B, N, D)
+
+
+def _per_token(m: torch.Tensor) -> torch.Tensor:
+    """A modulation (B, K) -> (B, 1, K), broadcast over the tokens; a per-token one (B, N, K) stays."""
+    return m[:, None] if m.ndim == 2 else m
 
 
 class AdaLayerNorm(nn.Module):
-    """LayerNorm (no affine) modulated by the timestep embedding: ``norm(x) * (1 + scale) + shift``."""
+    """LayerNorm (no affine) modulated by the timestep embedding: ``norm(x) * (1 + scale) + shift``; ``temb`` is
+    ``(B, D)`` (one timestep per sample) or ``(B, N, D)`` (one per token)."""
 
     def __init__(self, dim: int, eps: float = 1e-5) -> None:
         super().__init__()
@@ -101,8 +112,8 @@ class AdaLayerNorm(nn.Module):
         self.norm = nn.LayerNorm(dim, eps=eps, elementwise_affine=False)
 
     def forward(self, x: torch.Tensor, temb: torch.Tensor) -> torch.Tensor:
-        scale, shift = self.linear(F.silu(temb)).chunk(2, dim=-1)  # (B, D) each
-        return self.norm(x) * (1 + scale[:, None]) + shift[:, None]  # (B, N, D)
+        scale, shift = _per_token(self.linear(F.silu(temb))).chunk(2, dim=-1)  # (B, 1 or N, D) each
+        return self.norm(x) * (1 + scale) + shift  # (B, N, D)
 
 
 class Attention(nn.Module):
@@ -248,9 +259,14 @@ class CrossAttentionDiT(nn.Module):
                 raise ValueError(
                     f"context_mask: expected shape {tuple(context.shape[:2])}, got {tuple(context_mask.shape)}"
                 )
-        if timestep_bucket.shape != (b,) or timestep_bucket.is_floating_point() or timestep_bucket.is_complex():
+        n = hidden.shape[1]
+        if (
+            tuple(timestep_bucket.shape) not in ((b,), (b, n))
+            or timestep_bucket.is_floating_point()
+            or timestep_bucket.is_complex()
+        ):
             raise ValueError(
-                f"timestep_bucket: expected an integer tensor of shape ({b},), "
+                f"timestep_bucket: expected an integer tensor of shape ({b},) or ({b}, {n}) (per token), "
                 f"got {timestep_bucket.dtype} {tuple(timestep_bucket.shape)}"
             )
 
@@ -261,10 +277,10 @@ class CrossAttentionDiT(nn.Module):
         context_mask: torch.Tensor | None,
         timestep_bucket: torch.Tensor,
     ) -> torch.Tensor:
-        """hidden (B, N, D), context (B, L, C), context_mask (B, L) bool or None, timestep_bucket (B,) long
-        -> (B, N, output_dim)."""
+        """hidden (B, N, D), context (B, L, C), context_mask (B, L) bool or None, timestep_bucket (B,) long (or
+        (B, N): one timestep per token, for a chunk with a clean prefix) -> (B, N, output_dim)."""
         self._validate(hidden, context, context_mask, timestep_bucket)
-        temb = self.timestep_encoder(timestep_bucket)  # (B, D)
+        temb = self.timestep_encoder(timestep_bucket)  # (B, D) or (B, N, D)
         x = hidden.contiguous()
         ckpt = self.gradient_checkpointing and self.training and torch.is_grad_enabled()
         for block in self.transformer_blocks:
@@ -272,6 +288,6 @@ class CrossAttentionDiT(nn.Module):
                 x = checkpoint(block, x, temb, context, context_mask, use_reentrant=False)
             else:
                 x = block(x, temb, context, context_mask)  # (B, N, D)
-        shift, scale = self.proj_out_1(F.silu(temb)).chunk(2, dim=-1)  # (B, D) each
-        x = self.norm_out(x) * (1 + scale[:, None]) + shift[:, None]  # (B, N, D)
+        shift, scale = _per_token(self.proj_out_1(F.silu(temb))).chunk(2, dim=-1)  # (B, 1 or N, D) each
+        x = self.norm_out(x) * (1 + scale) + shift  # (B, N, D)
         return self.proj_out_2(x)  # (B, N, output_dim)

@@ -106,11 +106,12 @@ def sample_beta(
 
 
 def bucket_sinusoid(buckets: torch.Tensor, dim: int) -> torch.Tensor:
-    """GR00T action-encoder sinusoid: ``[sin(k w_j), cos(k w_j)]``, ``w_j = 10000^(-j / (dim/2))``. (B,) -> (B, dim)."""
+    """GR00T action-encoder sinusoid: ``[sin(k w_j), cos(k w_j)]``, ``w_j = 10000^(-j / (dim/2))``. (B,) -> (B, dim);
+    (B, H) -> (B, H, dim)."""
     half = dim // 2
     freqs = torch.exp(-math.log(10000.0) * torch.arange(half, dtype=torch.float32, device=buckets.device) / half)
-    args = buckets.float()[:, None] * freqs[None, :]  # (B, half)
-    enc = torch.cat([torch.sin(args), torch.cos(args)], dim=-1)  # (B, 2 * half)
+    args = buckets.float()[..., None] * freqs  # (B, half) or (B, H, half)
+    enc = torch.cat([torch.sin(args), torch.cos(args)], dim=-1)  # (..., 2 * half)
     if dim % 2 == 1:
         enc = F.pad(enc, (0, 1))
     return enc
@@ -129,7 +130,7 @@ class MLP(nn.Module):
 
 
 class ActionEncoder(nn.Module):
-    """Noisy actions (B, H, A) + integer bucket (B,) -> action tokens (B, H, D)."""
+    """Noisy actions (B, H, A) + integer bucket (B,) or one per action (B, H) -> action tokens (B, H, D)."""
 
     def __init__(self, action_dim: int, width: int) -> None:
         super().__init__()
@@ -140,8 +141,9 @@ class ActionEncoder(nn.Module):
 
     def forward(self, actions: torch.Tensor, buckets: torch.Tensor) -> torch.Tensor:
         a = self.layer1(actions)  # (B, H, D)
-        t = bucket_sinusoid(buckets, self.width).to(a.dtype)  # (B, D)
-        t = t[:, None, :].expand(-1, actions.shape[1], -1)  # (B, H, D)
+        t = bucket_sinusoid(buckets, self.width).to(a.dtype)  # (B, D) or (B, H, D)
+        if t.ndim == 2:
+            t = t[:, None, :].expand(-1, actions.shape[1], -1)  # (B, H, D)
         x = F.silu(self.layer2(torch.cat([a, t], dim=-1)))  # (B, H, D); swish == SiLU
         return self.layer3(x)  # (B, H, D)
 
@@ -267,11 +269,15 @@ class FlowMatchingActionHead(nn.Module):
         context: torch.Tensor,
         context_mask: torch.Tensor | None,
         state: torch.Tensor | None = None,
+        prefix_len: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Predicted velocity ``A - eps`` at noisy actions ``x`` (B, H, A) and bucket ``k`` (int or (B,)).
 
         Differentiable w.r.t. ``x`` (used by RTC guidance). ``context`` (B, L, C), ``context_mask`` (B, L) bool
         with True = attend (None: attend everywhere), ``state`` (B, S) or (B, 1, S) or None. Returns (B, H, A).
+        ``prefix_len`` (B,) long: the first ``prefix_len[b]`` actions of ``x`` are clean (given, not noisy); their
+        tokens carry the last bucket (tau = 1) in the action encoder and the DiT's modulation, every other token
+        carries ``k`` (training-time action conditioning). None: every token carries ``k``, the starVLA head.
         """
         b = self._check_context(context, context_mask)
         self._check_chunk("x", x, b)
@@ -279,14 +285,35 @@ class FlowMatchingActionHead(nn.Module):
         dtype = self._dtype
         k = self._as_bucket(bucket, b, x.device)  # (B,)
         state_tok = self._encode_state(state, b)  # (B, 1, D) or None
-        act = self.action_encoder(x.to(dtype), k)  # (B, H, D)
+        fut = self.future_tokens.weight[None].expand(b, -1, -1)  # (B, F, D)
+        front = fut.shape[1] + (0 if state_tok is None else 1)
+        k_act: torch.Tensor = k  # (B,)
+        k_seq: torch.Tensor = k  # (B,)
+        if prefix_len is not None:
+            clean = self.prefix_mask(prefix_len, b, x.device)  # (B, H)
+            k_act = torch.where(clean, self.cfg.num_timestep_buckets - 1, k[:, None])  # (B, H)
+            k_seq = torch.cat([k[:, None].expand(b, front), k_act], dim=1)  # (B, [1] + F + H)
+        act = self.action_encoder(x.to(dtype), k_act)  # (B, H, D)
         pos = torch.arange(h, device=x.device)
         act = act + self.position_embedding(pos)[None]  # (B, H, D)
-        fut = self.future_tokens.weight[None].expand(b, -1, -1)  # (B, F, D)
         parts = [fut, act] if state_tok is None else [state_tok, fut, act]
         seq = torch.cat(parts, dim=1)  # (B, [1] + F + H, D)
-        out = self.model(seq, context.to(dtype), context_mask, k)  # (B, [1] + F + H, output_dim)
+        out = self.model(seq, context.to(dtype), context_mask, k_seq)  # (B, [1] + F + H, output_dim)
         return self.action_decoder(out[:, -h:])  # (B, H, A)
+
+    def prefix_mask(self, prefix_len: torch.Tensor, b: int, device: torch.device) -> torch.Tensor:
+        """(B, H) bool, True on the first ``prefix_len[b]`` positions of each chunk (the clean prefix)."""
+        h = self.cfg.action_horizon
+        if (
+            not isinstance(prefix_len, torch.Tensor)
+            or prefix_len.is_floating_point()
+            or prefix_len.dtype == torch.bool
+            or tuple(prefix_len.shape) != (b,)
+        ):
+            raise ValueError(f"prefix_len: expected an integer tensor of shape ({b},), got {prefix_len!r}")
+        if bool(((prefix_len < 0) | (prefix_len > h)).any()):
+            raise ValueError(f"prefix_len: expected values in [0, {h}], got {prefix_len.tolist()}")
+        return torch.arange(h, device=device)[None, :] < prefix_len.to(device)[:, None]
 
     # ------------------------------------------------------------------ loss
 
@@ -338,11 +365,21 @@ class FlowMatchingActionHead(nn.Module):
         t = tau.to(dtype)[:, None, None]  # (R*B, 1, 1)
         x_tau = (1 - t) * eps + t * target_actions  # (R*B, H, A)
         target = target_actions - eps  # (R*B, H, A)
-        pred = self.velocity(x_tau, k, context, context_mask, state)  # (R*B, H, A)
+        prefix_len = None
+        keep = None if action_mask is None else action_mask.repeat(r, 1, 1)  # (R*B, H, A) bool
+        if self.cfg.prefix_max_delay > 0:
+            # Training-time action conditioning: d ~ U{0..prefix_max_delay} clean actions lead the chunk (as the
+            # actions a robot commits to while the next chunk is computed); they are inputs, not targets.
+            d_max = self.cfg.prefix_max_delay
+            prefix_len = torch.randint(0, d_max + 1, (n,), generator=generator, device=gdev).to(device)
+            clean = self.prefix_mask(prefix_len, n, device)[:, :, None]  # (R*B, H, 1)
+            x_tau = torch.where(clean, target_actions, x_tau)
+            keep = ~clean.expand(n, h, a) if keep is None else keep & ~clean
+        pred = self.velocity(x_tau, k, context, context_mask, state, prefix_len=prefix_len)  # (R*B, H, A)
         sq = (pred.float() - target.float()) ** 2  # (R*B, H, A)
-        if action_mask is None:
+        if keep is None:
             return sq.mean()
-        m = action_mask.repeat(r, 1, 1).to(sq.dtype)  # (R*B, H, A)
+        m = keep.to(sq.dtype)  # (R*B, H, A)
         return (sq * m).sum() / m.sum().clamp(min=1.0)
 
     # -------------------------------------------------------------- sampling
@@ -400,6 +437,47 @@ class FlowMatchingActionHead(nn.Module):
             k = int(i / num_steps * nb)
             a = a + dt * self.velocity(a, k, context, context_mask, state).float()  # (B, H, A)
         return a
+
+    @torch.no_grad()
+    def sample_with_prefix(
+        self,
+        context: torch.Tensor,
+        context_mask: torch.Tensor | None,
+        state: torch.Tensor | None,
+        prefix: torch.Tensor,
+        prefix_len: torch.Tensor,
+        *,
+        num_steps: int | None = None,
+        noise: torch.Tensor | None = None,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
+        """`sample` with the first ``prefix_len[b]`` actions of each chunk given: ``prefix`` (B, H, A) normalized
+        (only its first ``prefix_len[b]`` rows are read). Every Euler step sees them clean (`velocity`'s
+        ``prefix_len``) and the result carries them unchanged. A head trained with ``prefix_max_delay >= d``
+        continues a committed prefix of ``d`` actions; an untrained one does plain inpainting. Eager. (B, H, A).
+        """
+        b = self._check_context(context, context_mask)
+        self._check_chunk("prefix", prefix, b)
+        n = self.cfg.num_inference_steps if num_steps is None else num_steps
+        if not isinstance(n, int) or isinstance(n, bool) or n < 1:
+            raise ValueError(f"num_steps: expected an int >= 1, got {num_steps!r}")
+        device = context.device
+        clean = self.prefix_mask(prefix_len, b, device)[:, :, None]  # (B, H, 1)
+        y = prefix.to(device=device, dtype=torch.float32)
+        if noise is not None:
+            self._check_chunk("noise", noise, b)
+            a = noise.to(device=device, dtype=torch.float32)
+        else:
+            gdev = _draw_device(generator, device)
+            shape = (b, self.cfg.action_horizon, self.cfg.action_dim)
+            a = torch.randn(shape, generator=generator, device=gdev, dtype=torch.float32).to(device)
+        nb = self.cfg.num_timestep_buckets
+        plen = prefix_len.to(device)
+        for i in range(n):
+            a = torch.where(clean, y, a)
+            v = self.velocity(a, int(i / n * nb), context, context_mask, state, prefix_len=plen).float()
+            a = a + (1.0 / n) * v  # (B, H, A)
+        return torch.where(clean, y, a)
 
     # ------------------------------------------------------------- compiling
 

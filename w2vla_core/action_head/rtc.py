@@ -20,6 +20,11 @@ the guided step is exactly that of the paper's reference code
     lam   = min(beta, (1 - tau) / (tau r2)),  r2 = (1 - tau)^2 / (tau^2 + (1 - tau)^2)
     A    <- A + (v + lam g) / n
 
+Mode "prefix" (training-time action conditioning, Black et al. 2025, arXiv 2512.05964) guides nothing: the first
+d = sum(W > 0.5) actions of Y are given to the action head as clean tokens with their own timestep
+(`FlowMatchingActionHead.sample_with_prefix`), and the new chunk carries them unchanged. A head trained with
+`action_head.prefix_max_delay >= d` continues them; for any other head it is plain inpainting.
+
 Only the action head runs per step; the encoded context (VLM, wrist encoder, predictor, adapter) is computed once
 by the caller and reused. Mode "off" is plain `action_head.sample`. `sample_guided` takes one `Guide` (or None:
 plain sampling) per sample of a batch and runs each mode's samples together.
@@ -36,13 +41,14 @@ import numpy as np
 import torch
 
 SCHEDULES = ("exp", "linear", "ones", "zeros")
-MODES = ("vjp", "jacobian_free", "off")
+MODES = ("vjp", "jacobian_free", "prefix", "off")
 
 
 @dataclass
 class Guide:
-    """RTC guidance of one sample: `mode` ("vjp", "jacobian_free" or "off"), the soft mask W (H,), the target Y (H, A)
-    in normalized action space (`shift_chunk` of the previous chunk) and the guidance clip beta."""
+    """RTC guidance of one sample: `mode` ("vjp", "jacobian_free", "prefix" or "off"), the soft mask W (H,), the target
+    Y (H, A) in normalized action space (`shift_chunk` of the previous chunk) and the guidance clip beta (unused by
+    "prefix", which reads the hard mask W > 0.5 as its clean prefix)."""
 
     mode: str
     weights: torch.Tensor  # (H,)
@@ -112,7 +118,7 @@ def guided_sample(
     """RTC-guided Euler integration of `head.velocity` (a FlowMatchingActionHead). Returns (B, H, A) float32.
 
     context (B, L, C), context_mask (B, L) bool, state (B, S) or None, noise (B, H, A) = a_0, weights (B, H) = W,
-    target (B, H, A) = Y (normalized), beta (B,) guidance clips. `mode`: "vjp", "jacobian_free" or "off".
+    target (B, H, A) = Y (normalized), beta (B,) guidance clips. `mode`: one of `MODES`.
     """
     if mode not in MODES:
         raise ValueError(f"mode: expected one of {MODES}, got {mode!r}")
@@ -127,6 +133,11 @@ def guided_sample(
             f"weights/target: expected ({b}, {h}) and ({b}, {h}, {a_dim}), got "
             f"{tuple(weights.shape)} and {tuple(target.shape)}"
         )
+    if mode == "prefix":
+        prefix_len = (weights > 0.5).sum(dim=1).to(device=device, dtype=torch.long)  # (B,)
+        return head.sample_with_prefix(
+            context, context_mask, state, target.to(device), prefix_len, num_steps=num_steps, noise=noise
+        ).float()
     w = weights.to(device, torch.float32)[:, :, None]  # (B, H, 1)
     y = target.to(device, torch.float32)  # (B, H, A)
     beta_t = torch.as_tensor(beta, dtype=torch.float32, device=device).reshape(b)  # (B,)

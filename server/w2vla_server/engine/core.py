@@ -800,7 +800,8 @@ class Engine:
         )
 
     def _guide(self, r: RTCRequest, prev: np.ndarray) -> Guide:
-        w = rtc_lib.prefix_weights(self.horizon, r.delay_steps, r.executed_steps, self.cfg.rtc_schedule)
+        schedule = "zeros" if r.mode == "prefix" else self.cfg.rtc_schedule  # prefix: the hard mask, i < d
+        w = rtc_lib.prefix_weights(self.horizon, r.delay_steps, r.executed_steps, schedule)
         y = rtc_lib.shift_chunk(prev, r.executed_steps)
         beta = r.max_guidance if r.max_guidance > 0 else self.cfg.rtc_max_guidance
         return Guide(mode=r.mode, weights=w, target=y, beta=float(beta))

@@ -1012,7 +1012,7 @@ def _models() -> dict:
         delay_steps: int = 0
         executed_steps: int = 0
         prev_chunk_start_step: int = 0
-        mode: str = Field("vjp", description='"vjp", "jacobian_free" or "off"')
+        mode: str = Field("vjp", description='"vjp", "jacobian_free", "prefix" or "off"')
         max_guidance: float = 0.0
 
     image = str | list[list[list[int]]] | Tensor
