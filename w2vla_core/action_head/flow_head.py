@@ -18,6 +18,10 @@ Flow matching (tau = 1 is data, tau = 0 is noise)::
     loss = mean((v_hat(X_tau, k) - v)^2)                               (over valid entries if action_mask is given)
     sampling: a_0 = eps; a <- a + (1/N) * v_hat(a, int(i / N * buckets)) for i = 0..N-1
 
+With ``prefix_max_delay = D > 0`` (training-time action conditioning) each copy also draws d ~ U{0..D}: X_tau's
+first d actions are the clean A, their tokens carry the last bucket, and the loss covers the other H - d actions;
+`sample_with_prefix` is the matching sampler. D = 0 is the starVLA head and loss exactly.
+
 Compiling: :meth:`FlowMatchingActionHead.compile_sampler` puts the whole N-step Euler loop (N DiT passes) under one
 ``torch.compile``; with ``mode="reduce-overhead"`` or ``"max-autotune"`` on CUDA inductor replays it as CUDA graphs
 (one graph launch per chunk instead of hundreds of kernel launches). ``sample`` then calls the compiled loop except
