@@ -77,12 +77,14 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np
 
+from w2vla_client.types import RTC_MODES as WIRE_RTC_MODES
+
 log = logging.getLogger("w2vla_sim.eval")
 
 DEFAULT_ENV = "metaworld/pick-place-v3"
 DEFAULT_MAX_STEPS = 500
 BLENDS = ("crossfade", "rtc", "none")
-RTC_MODES = ("vjp", "jacobian_free", "prefix")  # the server's, less "off" (that is --blend crossfade / none)
+RTC_MODES = tuple(m for m in WIRE_RTC_MODES if m != "off")  # "off" is --blend crossfade / none
 HISTORY_PACES = ("playback", "ticks")
 
 

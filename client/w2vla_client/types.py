@@ -17,6 +17,9 @@ from typing import Dict, Optional, Tuple
 
 import numpy as np
 
+# The values of `RTCRequest.mode` the server accepts (the engine's dispatch is w2vla_core.action_head.rtc.MODES).
+RTC_MODES = ("vjp", "jacobian_free", "prefix", "off")
+
 
 @dataclass(frozen=True)
 class RTCRequest:

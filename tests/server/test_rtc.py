@@ -12,12 +12,17 @@ import pytest
 import torch
 
 from w2vla_client.errors import InvalidObservationError, StepOrderError
-from w2vla_client.types import RTCRequest
+from w2vla_client.types import RTC_MODES, RTCRequest
 from w2vla_core.action_head import rtc
 from w2vla_core.batch import random_batch
 from w2vla_server.config import ServerConfig
 from w2vla_server.engine import Engine
 from w2vla_server.testing import make_observation, tiny_model
+
+
+def test_the_wire_modes_are_the_engines_modes():
+    # the server validates RTCRequest.mode against the client's list and dispatches on the core's
+    assert sorted(RTC_MODES) == sorted(rtc.MODES)
 
 
 def test_worked_example_linear_mask():

@@ -406,18 +406,7 @@ class FlowMatchingActionHead(nn.Module):
         without. Dropout follows the module's train/eval mode (call ``eval()`` first).
         """
         b = self._check_context(context, context_mask)
-        n = self.cfg.num_inference_steps if num_steps is None else num_steps
-        if not isinstance(n, int) or isinstance(n, bool) or n < 1:
-            raise ValueError(f"num_steps: expected an int >= 1, got {num_steps!r}")
-        h, a_dim = self.cfg.action_horizon, self.cfg.action_dim
-        device = context.device
-        if noise is not None:
-            self._check_chunk("noise", noise, b)
-            a = noise.to(device=device, dtype=torch.float32)
-        else:
-            gdev = _draw_device(generator, device)
-            a = torch.randn((b, h, a_dim), generator=generator, device=gdev, dtype=torch.float32).to(device)
-        # a is float32 whatever the weights' dtype: the integration state keeps float32 precision
+        n, a = self._start(b, context.device, num_steps, noise, generator)
         if self._sampler is not None and not enable_grad and not self._sampler_off:
             if self._sampler_cudagraphs:
                 torch.compiler.cudagraph_mark_step_begin()  # a new graph generation: the last output was consumed
@@ -425,6 +414,27 @@ class FlowMatchingActionHead(nn.Module):
             return self._sampler(a, context, context_mask, state, n)
         with torch.set_grad_enabled(enable_grad):
             return self._euler(a, context, context_mask, state, n)
+
+    def _start(
+        self,
+        b: int,
+        device: torch.device,
+        num_steps: int | None,
+        noise: torch.Tensor | None,
+        generator: torch.Generator | None,
+    ) -> tuple[int, torch.Tensor]:
+        """The Euler step count (``num_steps`` checked, default ``cfg.num_inference_steps``) and the chunk at tau = 0:
+        ``noise`` (checked) or N(0, I) from ``generator``, (b, H, A) float32 whatever the weights' dtype (the
+        integration state keeps float32 precision)."""
+        n = self.cfg.num_inference_steps if num_steps is None else num_steps
+        if not isinstance(n, int) or isinstance(n, bool) or n < 1:
+            raise ValueError(f"num_steps: expected an int >= 1, got {num_steps!r}")
+        if noise is not None:
+            self._check_chunk("noise", noise, b)
+            return n, noise.to(device=device, dtype=torch.float32)
+        gdev = _draw_device(generator, device)
+        shape = (b, self.cfg.action_horizon, self.cfg.action_dim)
+        return n, torch.randn(shape, generator=generator, device=gdev, dtype=torch.float32).to(device)
 
     def _euler(
         self,
@@ -462,19 +472,10 @@ class FlowMatchingActionHead(nn.Module):
         """
         b = self._check_context(context, context_mask)
         self._check_chunk("prefix", prefix, b)
-        n = self.cfg.num_inference_steps if num_steps is None else num_steps
-        if not isinstance(n, int) or isinstance(n, bool) or n < 1:
-            raise ValueError(f"num_steps: expected an int >= 1, got {num_steps!r}")
         device = context.device
+        n, a = self._start(b, device, num_steps, noise, generator)
         clean = self.prefix_mask(prefix_len, b, device)[:, :, None]  # (B, H, 1)
         y = prefix.to(device=device, dtype=torch.float32)
-        if noise is not None:
-            self._check_chunk("noise", noise, b)
-            a = noise.to(device=device, dtype=torch.float32)
-        else:
-            gdev = _draw_device(generator, device)
-            shape = (b, self.cfg.action_horizon, self.cfg.action_dim)
-            a = torch.randn(shape, generator=generator, device=gdev, dtype=torch.float32).to(device)
         nb = self.cfg.num_timestep_buckets
         plen = prefix_len.to(device)
         for i in range(n):

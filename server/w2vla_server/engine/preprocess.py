@@ -37,8 +37,7 @@ import torch
 import torch.nn.functional as F
 
 from w2vla_client.errors import invalid
-from w2vla_client.types import Observation, RTCRequest
-from w2vla_core.action_head.rtc import MODES as RTC_MODES
+from w2vla_client.types import RTC_MODES, Observation, RTCRequest
 from w2vla_core.batch import Batch
 from w2vla_core.config import W2VLAConfig
 from w2vla_core.data.normalization import Normalizer
