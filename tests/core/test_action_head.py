@@ -244,13 +244,18 @@ def test_flow_matching_fits_context_selected_modes() -> None:
     opt = torch.optim.Adam(head.parameters(), lr=3e-3)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
     mask = torch.ones(64, 2, dtype=torch.bool)
-    for _ in range(steps):
-        ctx, acts = batch(64, g)
-        loss = head.loss(ctx, mask, acts, generator=g)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        sched.step()
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # tensors this small gain nothing from a second thread and stall when a core is busy
+    try:
+        for _ in range(steps):
+            ctx, acts = batch(64, g)
+            loss = head.loss(ctx, mask, acts, generator=g)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            sched.step()
+    finally:
+        torch.set_num_threads(threads)
     head.eval()
     n = 256
     gs = torch.Generator().manual_seed(123)
