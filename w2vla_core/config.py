@@ -274,6 +274,12 @@ class ActionHeadConfig:
     # ground-truth actions (inputs with their own timestep, no loss), so at inference the head continues the actions
     # a robot commits to during the round trip (RTC mode "prefix"). 0 = off: the paper's and starVLA's training.
     prefix_max_delay: int = 0
+    # With prefix_max_delay > 0: the probability that a training chunk gets no prefix at all (d = 0) before d is
+    # drawn, so a chunk's first positions keep more of their loss (they are the ones played at a short delay).
+    prefix_zero_prob: float = 0.0
+    # With prefix_max_delay > 0: std of Gaussian noise (normalized action units) added to the clean prefix in
+    # training, so the head does not take the prefix for exact (at inference it is the head's own earlier plan).
+    prefix_noise_std: float = 0.0
 
     def __post_init__(self) -> None:
         _check(
@@ -295,6 +301,19 @@ class ActionHeadConfig:
             "action_head.prefix_max_delay",
             self.prefix_max_delay,
             f"in [0, action_horizon - 1 = {self.action_horizon - 1}]",
+        )
+        on = self.prefix_max_delay > 0
+        _check(
+            0.0 <= self.prefix_zero_prob <= 1.0 and (on or self.prefix_zero_prob == 0.0),
+            "action_head.prefix_zero_prob",
+            self.prefix_zero_prob,
+            "in [0, 1]" if on else "0 while prefix_max_delay is 0",
+        )
+        _check(
+            self.prefix_noise_std >= 0.0 and (on or self.prefix_noise_std == 0.0),
+            "action_head.prefix_noise_std",
+            self.prefix_noise_std,
+            ">= 0" if on else "0 while prefix_max_delay is 0",
         )
         _check(0.0 < self.noise_s <= 1.0, "action_head.noise_s", self.noise_s, "in (0, 1]")
         _check(

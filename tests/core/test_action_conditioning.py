@@ -16,7 +16,7 @@ from w2vla_core.config import ActionHeadConfig
 H, A, C = 8, 4, 12
 
 
-def _head(prefix_max_delay: int = 0, seed: int = 0) -> FlowMatchingActionHead:
+def _head(prefix_max_delay: int = 0, seed: int = 0, **prefix: float) -> FlowMatchingActionHead:
     torch.manual_seed(seed)
     cfg = ActionHeadConfig(
         num_layers=2,
@@ -32,6 +32,7 @@ def _head(prefix_max_delay: int = 0, seed: int = 0) -> FlowMatchingActionHead:
         state_dim=2,
         repeated_diffusion_steps=2,
         prefix_max_delay=prefix_max_delay,
+        **prefix,
     )
     return FlowMatchingActionHead(cfg, C).eval()
 
@@ -145,3 +146,56 @@ def test_the_prefix_rtc_mode_reads_the_hard_mask_of_the_guide():
 def test_a_prefix_as_long_as_the_chunk_is_refused_by_name():
     with pytest.raises(ValueError, match="action_head.prefix_max_delay"):
         dataclasses.replace(_head().cfg, prefix_max_delay=H)
+
+
+def _spy_loss(head, monkeypatch, b=4, seed=5):
+    ctx, state, actions = _inputs(b=b)
+    seen = {}
+    orig = head.velocity
+
+    def spy(x, bucket, context, mask, st=None, prefix_len=None):
+        seen.update(x=x.detach().clone(), prefix_len=None if prefix_len is None else prefix_len.clone())
+        return orig(x, bucket, context, mask, st, prefix_len=prefix_len)
+
+    monkeypatch.setattr(head, "velocity", spy)
+    loss = head.loss(ctx, None, actions, state=state, generator=torch.Generator().manual_seed(seed))
+    return loss, seen, actions.repeat(head.cfg.repeated_diffusion_steps, 1, 1)
+
+
+def test_prefix_zero_prob_one_trains_every_chunk_without_a_prefix(monkeypatch):
+    loss, seen, _ = _spy_loss(_head(5, prefix_zero_prob=1.0), monkeypatch)
+    assert torch.equal(seen["prefix_len"], torch.zeros(8, dtype=torch.long))
+    # and the loss is the plain loss of the same weights on the same tau and eps (drawn before the prefix)
+    plain = _head(0).loss(*_loss_args(), generator=torch.Generator().manual_seed(5))
+    torch.testing.assert_close(loss, plain, rtol=1e-5, atol=1e-6)
+    # a fraction in between empties some prefixes that U{0..5} alone would have kept
+    _, half, _ = _spy_loss(_head(5, prefix_zero_prob=0.5), monkeypatch, b=64)
+    zeros = float((half["prefix_len"] == 0).float().mean())
+    assert 0.5 < zeros < 0.75, zeros  # 0.5 + 0.5 / 6 expected
+
+
+def _loss_args():
+    ctx, state, actions = _inputs(b=4)
+    return ctx, None, actions, state
+
+
+def test_prefix_noise_std_gives_an_approximate_prefix_and_leaves_the_rest_alone(monkeypatch):
+    _, exact, target = _spy_loss(_head(5), monkeypatch)
+    _, noisy, _ = _spy_loss(_head(5, prefix_noise_std=0.3), monkeypatch)
+    d = noisy["prefix_len"]
+    assert torch.equal(d, exact["prefix_len"])  # the noise is drawn after d
+    diffs = []
+    for i, di in enumerate(d.tolist()):
+        torch.testing.assert_close(noisy["x"][i, di:], exact["x"][i, di:])  # the noised rest: unchanged
+        diffs.append(noisy["x"][i, :di] - target[i, :di])
+    diff = torch.cat(diffs)
+    assert diff.numel() > 20 and 0.15 < float(diff.std()) < 0.45, float(diff.std())
+
+
+def test_prefix_options_without_a_prefix_are_refused_by_name():
+    with pytest.raises(ValueError, match="action_head.prefix_zero_prob"):
+        dataclasses.replace(_head().cfg, prefix_zero_prob=0.5)
+    with pytest.raises(ValueError, match="action_head.prefix_noise_std"):
+        dataclasses.replace(_head().cfg, prefix_noise_std=0.1)
+    with pytest.raises(ValueError, match="action_head.prefix_zero_prob"):
+        dataclasses.replace(_head(5).cfg, prefix_zero_prob=1.5)

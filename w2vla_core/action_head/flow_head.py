@@ -20,7 +20,8 @@ Flow matching (tau = 1 is data, tau = 0 is noise)::
 
 With ``prefix_max_delay = D > 0`` (training-time action conditioning) each copy also draws d ~ U{0..D}: X_tau's
 first d actions are the clean A, their tokens carry the last bucket, and the loss covers the other H - d actions;
-`sample_with_prefix` is the matching sampler. D = 0 is the starVLA head and loss exactly.
+`sample_with_prefix` is the matching sampler. D = 0 is the starVLA head and loss exactly. ``prefix_zero_prob = p``
+sets d = 0 for a fraction p of the copies, and ``prefix_noise_std = s`` gives the prefix as A + s * N(0, I).
 
 Compiling: :meth:`FlowMatchingActionHead.compile_sampler` puts the whole N-step Euler loop (N DiT passes) under one
 ``torch.compile``; with ``mode="reduce-overhead"`` or ``"max-autotune"`` on CUDA inductor replays it as CUDA graphs
@@ -374,10 +375,17 @@ class FlowMatchingActionHead(nn.Module):
         if self.cfg.prefix_max_delay > 0:
             # Training-time action conditioning: d ~ U{0..prefix_max_delay} clean actions lead the chunk (as the
             # actions a robot commits to while the next chunk is computed); they are inputs, not targets.
-            d_max = self.cfg.prefix_max_delay
-            prefix_len = torch.randint(0, d_max + 1, (n,), generator=generator, device=gdev).to(device)
+            d_max, p0, noise_std = self.cfg.prefix_max_delay, self.cfg.prefix_zero_prob, self.cfg.prefix_noise_std
+            prefix_len = torch.randint(0, d_max + 1, (n,), generator=generator, device=gdev)
+            if p0 > 0:  # no prefix for a fraction p0 of the chunks (drawn only when set: D-only runs are unchanged)
+                prefix_len = prefix_len.masked_fill(torch.rand((n,), generator=generator, device=gdev) < p0, 0)
+            prefix_len = prefix_len.to(device)
             clean = self.prefix_mask(prefix_len, n, device)[:, :, None]  # (R*B, H, 1)
-            x_tau = torch.where(clean, target_actions, x_tau)
+            given = target_actions
+            if noise_std > 0:  # an approximate prefix, as the head's own earlier plan is at inference
+                z = torch.randn((n, h, a), generator=generator, device=gdev, dtype=torch.float32).to(device, dtype)
+                given = target_actions + noise_std * z
+            x_tau = torch.where(clean, given, x_tau)
             keep = ~clean.expand(n, h, a) if keep is None else keep & ~clean
         pred = self.velocity(x_tau, k, context, context_mask, state, prefix_len=prefix_len)  # (R*B, H, A)
         sq = (pred.float() - target.float()) ** 2  # (R*B, H, A)
