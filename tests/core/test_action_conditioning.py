@@ -76,23 +76,31 @@ def test_an_empty_prefix_is_the_plain_velocity_and_a_prefix_changes_it():
             head.velocity(x, 400, ctx, None, state, prefix_len=bad)
 
 
-def test_training_gives_the_prefix_clean_and_takes_the_loss_on_the_rest_only(monkeypatch):
-    head = _head(prefix_max_delay=5)
-    ctx, state, actions = _inputs(b=4)
+def _spy_loss(head, monkeypatch, b=4, seed=5):
+    """The loss of ``head`` on ``_inputs(b)``, with what it handed its velocity net (the noised chunk x and the
+    prefix lengths) and what that returned; and the targets repeated as the loss repeats them."""
+    ctx, state, actions = _inputs(b=b)
     seen = {}
     orig = head.velocity
 
     def spy(x, bucket, context, mask, st=None, prefix_len=None):
-        seen.update(x=x.detach().clone(), k=bucket.clone(), prefix_len=prefix_len.clone())
         out = orig(x, bucket, context, mask, st, prefix_len=prefix_len)
-        seen["pred"] = out.detach().clone()
+        seen.update(
+            x=x.detach().clone(),
+            prefix_len=None if prefix_len is None else prefix_len.clone(),
+            pred=out.detach().clone(),
+        )
         return out
 
     monkeypatch.setattr(head, "velocity", spy)
-    g = torch.Generator().manual_seed(5)
-    loss = head.loss(ctx, None, actions, state=state, generator=g)
-    d = seen["prefix_len"]
-    target_actions = actions.repeat(2, 1, 1)  # repeated_diffusion_steps = 2
+    loss = head.loss(ctx, None, actions, state=state, generator=torch.Generator().manual_seed(seed))
+    return loss, seen, actions.repeat(head.cfg.repeated_diffusion_steps, 1, 1)
+
+
+def test_training_gives_the_prefix_clean_and_takes_the_loss_on_the_rest_only(monkeypatch):
+    head = _head(prefix_max_delay=5)
+    loss, seen, target_actions = _spy_loss(head, monkeypatch)
+    d = seen["prefix_len"]  # 4 samples x repeated_diffusion_steps = 2
     assert d.shape == (8,) and int(d.min()) >= 0 and int(d.max()) <= 5 and len(set(d.tolist())) > 1
     # the prefix is the ground truth, the rest is noisy
     for i, di in enumerate(d.tolist()):
@@ -148,35 +156,17 @@ def test_a_prefix_as_long_as_the_chunk_is_refused_by_name():
         dataclasses.replace(_head().cfg, prefix_max_delay=H)
 
 
-def _spy_loss(head, monkeypatch, b=4, seed=5):
-    ctx, state, actions = _inputs(b=b)
-    seen = {}
-    orig = head.velocity
-
-    def spy(x, bucket, context, mask, st=None, prefix_len=None):
-        seen.update(x=x.detach().clone(), prefix_len=None if prefix_len is None else prefix_len.clone())
-        return orig(x, bucket, context, mask, st, prefix_len=prefix_len)
-
-    monkeypatch.setattr(head, "velocity", spy)
-    loss = head.loss(ctx, None, actions, state=state, generator=torch.Generator().manual_seed(seed))
-    return loss, seen, actions.repeat(head.cfg.repeated_diffusion_steps, 1, 1)
-
-
 def test_prefix_zero_prob_one_trains_every_chunk_without_a_prefix(monkeypatch):
     loss, seen, _ = _spy_loss(_head(5, prefix_zero_prob=1.0), monkeypatch)
     assert torch.equal(seen["prefix_len"], torch.zeros(8, dtype=torch.long))
     # and the loss is the plain loss of the same weights on the same tau and eps (drawn before the prefix)
-    plain = _head(0).loss(*_loss_args(), generator=torch.Generator().manual_seed(5))
+    ctx, state, actions = _inputs(b=4)
+    plain = _head(0).loss(ctx, None, actions, state=state, generator=torch.Generator().manual_seed(5))
     torch.testing.assert_close(loss, plain, rtol=1e-5, atol=1e-6)
     # a fraction in between empties some prefixes that U{0..5} alone would have kept
     _, half, _ = _spy_loss(_head(5, prefix_zero_prob=0.5), monkeypatch, b=64)
     zeros = float((half["prefix_len"] == 0).float().mean())
     assert 0.5 < zeros < 0.75, zeros  # 0.5 + 0.5 / 6 expected
-
-
-def _loss_args():
-    ctx, state, actions = _inputs(b=4)
-    return ctx, None, actions, state
 
 
 def test_prefix_noise_std_gives_an_approximate_prefix_and_leaves_the_rest_alone(monkeypatch):
