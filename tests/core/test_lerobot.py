@@ -265,3 +265,45 @@ def test_string_features(tmp_path):
     assert r.values("phase") == list("abcdef") and r.row(4)["task"] == "task" and "phase" not in r.row(4)
     with pytest.raises(ValueError, match="expected \\[1\\] for a string feature"):
         LeRobotWriter(tmp_path / "bad", fps=5, features={"phase": {"dtype": "string", "shape": [2]}})
+
+
+_PEAK_SCRIPT = """
+import json, sys
+import pyarrow as pa
+from w2vla_core.data.lerobot import LeRobotReader
+r = LeRobotReader(sys.argv[1])
+key = r.camera_keys[0]
+col = r._image_table().column(key)
+pool = pa.default_memory_pool()
+before = pool.max_memory()
+r.frames(key, [3, r.num_frames - 2])
+print(json.dumps({"grew": pool.max_memory() - before, "column": col.nbytes, "chunks": col.num_chunks}))
+"""
+
+
+def test_reading_a_frame_does_not_copy_the_image_column(tmp_path):
+    # ChunkedArray.take concatenates every chunk of a column first: each request copied all the images of the
+    # dataset (53 MB on 200 pick-place episodes; 20 ms of a ~1 s training step, per camera and sample). Noise
+    # images, so PNG keeps them large; one episode per chunk as the writer stores them. Arrow's peak-allocation
+    # counter only rises, so it is read in a fresh interpreter.
+    import subprocess
+    import sys
+
+    rng = np.random.default_rng(0)
+    w = LeRobotWriter(tmp_path / "noise", fps=10, features=demo_features(32, 32, cameras=("main",)))
+    for _ in range(40):
+        w.add_episode(
+            {
+                "observation.images.main": rng.integers(0, 256, (5, 32, 32, 3), dtype=np.uint8),
+                "observation.state": np.zeros((5, 4), np.float32),
+                "action": np.zeros((5, 4), np.float32),
+            },
+            "pick up the red cube",
+        )
+    root = w.finalize()
+    out = subprocess.run(
+        [sys.executable, "-c", _PEAK_SCRIPT, str(root)], capture_output=True, text=True, check=True, timeout=120
+    )
+    m = json.loads(out.stdout)
+    assert m["chunks"] >= 10 and m["column"] > 500_000, m
+    assert m["grew"] < m["column"] / 10, m

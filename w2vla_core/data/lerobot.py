@@ -485,9 +485,10 @@ class LeRobotReader:
         todo = sorted({r for r in rows if (key, r) not in cache})
         if todo:
             col = self._image_table().column(key)
-            cells = col.take(np.asarray(todo, dtype=np.int64)).to_pylist()
-            for r, cell in zip(todo, cells, strict=True):
-                cache[(key, r)] = self._decode_image_cell(key, r, cell)
+            # one cell at a time: ChunkedArray.take concatenates every chunk of the column first, a copy of all
+            # the images of the dataset (53 MB for 200 pick-place episodes) for each request
+            for r in todo:
+                cache[(key, r)] = self._decode_image_cell(key, r, col[r].as_py())
                 while len(cache) > self.image_cache_frames:
                     cache.popitem(last=False)
         for r in rows:
