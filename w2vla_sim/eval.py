@@ -819,7 +819,7 @@ def add_eval_arguments(p: argparse.ArgumentParser, episodes: int = 10) -> None:
     p.add_argument(
         "--execution-steps",
         type=int,
-        default=None,
+        default=EvalConfig.execution_steps,
         help="request after at most this many actions of a chunk, or earlier when the latency needs it (default 4; "
         "0 = as late as the latency allows)",
     )

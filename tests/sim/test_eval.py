@@ -213,6 +213,20 @@ def test_every_frame_reaches_the_server_once_in_order(server):
     assert len(server_ms) == len(lats) and all(m > 0 for m in server_ms)
 
 
+def test_the_command_lines_re_plan_every_4_actions_by_default():
+    """w2vla-eval, w2vla-demo and w2vla-eval --suite mt10 without --execution-steps played as late as safe (their
+    argparse default was None, not EvalConfig's 4), so the documented commands did not run what they described."""
+    from w2vla_sim import demo, mt10
+
+    for argv, build in (
+        ([], ev.build_parser),
+        ([], demo.build_parser),
+        (["--suite", "mt10", "--out", "x"], mt10.build_parser),
+    ):
+        assert ev.config_from_args(build().parse_args(argv)).execution_steps == 4, build.__module__
+        assert ev.config_from_args(build().parse_args(argv + ["--execution-steps", "0"])).execution_steps is None
+
+
 @needs_ckpt
 def test_chunks_are_replanned_every_4_actions_by_default_not_as_late_as_safe(server):
     """The bundled checkpoint's 16-action chunk at 20 ms would be played ~10 actions open loop as late as safe (78 /
