@@ -215,7 +215,10 @@ def test_every_frame_reaches_the_server_once_in_order(server):
 
 def test_the_command_lines_re_plan_every_4_actions_by_default():
     """w2vla-eval, w2vla-demo and w2vla-eval --suite mt10 without --execution-steps played as late as safe (their
-    argparse default was None, not EvalConfig's 4), so the documented commands did not run what they described."""
+    argparse default was None, not EvalConfig's 4), so the documented commands did not run what they described.
+    Every flag left out must give EvalConfig's default (the episode count is each command's own)."""
+    import dataclasses
+
     from w2vla_sim import demo, mt10
 
     for argv, build in (
@@ -223,7 +226,9 @@ def test_the_command_lines_re_plan_every_4_actions_by_default():
         ([], demo.build_parser),
         (["--suite", "mt10", "--out", "x"], mt10.build_parser),
     ):
-        assert ev.config_from_args(build().parse_args(argv)).execution_steps == 4, build.__module__
+        cfg = ev.config_from_args(build().parse_args(argv))
+        assert cfg.execution_steps == 4, build.__module__
+        assert dataclasses.replace(cfg, episodes=ev.EvalConfig.episodes) == ev.EvalConfig(), build.__module__
         assert ev.config_from_args(build().parse_args(argv + ["--execution-steps", "0"])).execution_steps is None
 
 
