@@ -230,6 +230,9 @@ def test_the_command_lines_re_plan_every_4_actions_by_default():
         assert cfg.execution_steps == 4, build.__module__
         assert dataclasses.replace(cfg, episodes=ev.EvalConfig.episodes) == ev.EvalConfig(), build.__module__
         assert ev.config_from_args(build().parse_args(argv + ["--execution-steps", "0"])).execution_steps is None
+    assert ev.EvalConfig().execution_steps == 4
+    with pytest.raises(ValueError, match="execution_steps: expected >= 1"):
+        ev.EvalConfig(execution_steps=-1)
 
 
 @needs_ckpt
@@ -239,10 +242,6 @@ def test_chunks_are_replanned_every_4_actions_by_default_not_as_late_as_safe(ser
     from w2vla_client import W2VLAClient
     from w2vla_sim.envs import make_env
 
-    assert ev.EvalConfig().execution_steps == 4
-    assert ev.config_from_args(ev.build_parser().parse_args(["--execution-steps", "0"])).execution_steps is None
-    with pytest.raises(ValueError, match="execution_steps: expected >= 1"):
-        ev.EvalConfig(execution_steps=-1)
     env = make_env(ev.DEFAULT_ENV, size=64, max_episode_steps=48)
     played = {}
     try:
