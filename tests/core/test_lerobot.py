@@ -307,3 +307,23 @@ def test_reading_a_frame_does_not_copy_the_image_column(tmp_path):
     m = json.loads(out.stdout)
     assert m["chunks"] >= 10 and m["column"] > 500_000, m
     assert m["grew"] < m["column"] / 10, m
+
+
+def test_image_cache_decodes_each_frame_once_per_request(image_ds, monkeypatch):
+    # a request with more frames than the cache holds: its own decodes evict frames it returns, which were then
+    # decoded a second time; and the frames must still come back in request order
+    key = "observation.images.main"
+    want = LeRobotReader(image_ds).frames(key, [4, 0, 7, 2, 5])
+    r = LeRobotReader(image_ds, image_cache_frames=2)
+    decoded = []
+    real = LeRobotReader._decode_image_cell
+    monkeypatch.setattr(
+        LeRobotReader, "_decode_image_cell", lambda self, k, row, cell: decoded.append(row) or real(self, k, row, cell)
+    )
+    r.frames(key, [0, 7])
+    assert sorted(decoded) == [0, 7]
+    decoded.clear()
+    got = r.frames(key, [4, 0, 7, 2, 5])  # 0 and 7 are cached; three new frames evict them during the call
+    assert sorted(decoded) == [2, 4, 5], decoded
+    assert (got == want).all()
+    assert len(r._image_cache) == 2

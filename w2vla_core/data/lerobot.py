@@ -482,22 +482,20 @@ class LeRobotReader:
             self._image_cache = OrderedDict()
         cache = self._image_cache
         out: dict[int, np.ndarray] = {}
-        todo = sorted({r for r in rows if (key, r) not in cache})
+        for r in rows:  # hits first, so that this call's own decodes cannot evict a frame it is about to return
+            f = cache.get((key, r))
+            if f is not None:
+                cache.move_to_end((key, r))
+                out[r] = f
+        todo = sorted({r for r in rows if r not in out})
         if todo:
             col = self._image_table().column(key)
             # one cell at a time: ChunkedArray.take concatenates every chunk of the column first, a copy of all
             # the images of the dataset (53 MB for 200 pick-place episodes) for each request
             for r in todo:
-                cache[(key, r)] = self._decode_image_cell(key, r, col[r].as_py())
+                out[r] = cache[(key, r)] = self._decode_image_cell(key, r, col[r].as_py())
                 while len(cache) > self.image_cache_frames:
                     cache.popitem(last=False)
-        for r in rows:
-            f = cache.get((key, r))
-            if f is None:  # evicted by this very call (a request larger than the cache)
-                f = self._decode_image_cell(key, r, self._image_table().column(key)[r].as_py())
-            else:
-                cache.move_to_end((key, r))
-            out[r] = f
         return np.stack([out[r] for r in rows])
 
     def _decode_image_cell(self, key: str, row: int, cell: Any) -> np.ndarray:
