@@ -4,7 +4,11 @@ bad recipes name what is wrong; the random-shift augmentation moves content and 
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import re
+import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,6 +23,7 @@ from w2vla_core.data.augment import ShiftAugmentedDataset, shift_images
 from w2vla_core.data.lerobot_writer import LeRobotWriter, demo_features, write_demo_dataset
 from w2vla_core.train import recipe as rc
 from w2vla_core.train.cli import main
+from w2vla_core.train.trainer import train
 
 
 @pytest.fixture(scope="module")
@@ -69,6 +74,31 @@ def test_a_recipe_chains_its_stages_installs_the_last_and_does_not_retrain(root,
 
     with pytest.raises(ValueError, match="another config .*seed"):
         rc.run_recipe(recipe, root, out, seed=6, overrides={"progress": False}, say=lines.append)
+
+
+def test_a_resumed_stage_counts_its_earlier_runs_and_the_eta_uses_every_stage_done(root, tmp_path):
+    recipe = rc.load_recipe(_recipe_file(tmp_path))
+    out = tmp_path / "run"
+    cfgs = rc.stage_configs(recipe, root, out, seed=5, overrides={"progress": False})
+    train(dataclasses.replace(cfgs[0], steps=1))  # the first stage, interrupted after 1 of its 2 steps
+    prog_path = Path(cfgs[0].out) / "trainer_state" / "progress.json"
+    prog = json.loads(prog_path.read_text())
+    prog.update(wall_s=1000.0, cpu_s=900.0)  # as if that run had taken 1,000 s
+    prog_path.write_text(json.dumps(prog))
+
+    lines: list[str] = []
+    summary = rc.run_recipe(recipe, root, out, seed=5, overrides={"progress": False}, say=lines.append)
+    first, second = summary["stages"]
+    assert "resuming" in lines[0]
+    assert 1000.0 < first["wall_s"] < 1600.0 and 900.0 < first["cpu_s"] < 1500.0 and first["times_complete"]
+    assert summary["cpu_s"] == pytest.approx(first["cpu_s"] + second["cpu_s"], abs=0.2)
+    # 2 steps left at the first stage's ~500 s per step, its earlier run included: ETA about 16-20 minutes
+    assert re.search(r"ETA 1[6-9]m\d\ds", lines[1]), lines[1]
+
+    shutil.rmtree(cfgs[1].out)  # retrain only the second stage: the skipped first one still gives the ETA
+    lines.clear()
+    rc.run_recipe(recipe, root, out, seed=5, overrides={"progress": False}, say=lines.append)
+    assert "done, skipped" in lines[0] and re.search(r"ETA 1[6-9]m\d\ds", lines[1]), lines
 
 
 def test_the_cli_runs_a_recipe_and_prints_its_summary(root, tmp_path, capsys):

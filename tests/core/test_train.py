@@ -155,6 +155,28 @@ def test_resume_gives_the_same_losses(root, tmp_path):
     assert json.loads((half / "trainer_state" / "progress.json").read_text())["step"] == 6
 
 
+def test_a_resumed_run_adds_the_time_its_saved_state_records(root, tmp_path, caplog):
+    first = train(_tc(root, tmp_path, steps=1, seed=5))
+    prog_path = tmp_path / "trainer_state" / "progress.json"
+    prog = json.loads(prog_path.read_text())
+    assert first.totals_complete and first.total_cpu_s > 0 and prog["cpu_s"] > 0 and prog["wall_s"] > 0
+    prog.update(wall_s=5000.0, cpu_s=4000.0)  # as if the run before the interruption had taken that long
+    prog_path.write_text(json.dumps(prog))
+    rest = train(_tc(root, tmp_path, steps=2, seed=5, resume="auto"))
+    assert rest.totals_complete
+    assert 5000.0 + rest.wall_s <= rest.total_wall_s < 5000.0 + 600 and 4000.0 < rest.total_cpu_s < 4000.0 + 600
+    saved = json.loads(prog_path.read_text())
+    assert saved["step"] == 2 and saved["wall_s"] >= 5000.0 + rest.wall_s and saved["cpu_s"] > 4000.0
+
+    for k in ("wall_s", "cpu_s"):  # a state saved before time was recorded: totals count from the resume
+        saved.pop(k)
+    prog_path.write_text(json.dumps(saved))
+    with caplog.at_level(logging.WARNING, logger="w2vla_core.train.trainer"):
+        again = train(_tc(root, tmp_path, steps=3, seed=5, resume="auto"))
+    assert not again.totals_complete and again.total_wall_s < 5000.0
+    assert any("records no wall/CPU seconds" in r.getMessage() for r in caplog.records)
+
+
 def test_init_weights_fine_tunes_a_stateless_checkpoint_with_state(root, tmp_path):
     src = train(_tc(root, tmp_path / "src", steps=2, state_dim=0, seed=3))
     assert src.model_config.action_head.state_dim == 0

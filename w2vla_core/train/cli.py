@@ -327,7 +327,8 @@ def _run_recipe(parser: argparse.ArgumentParser, ns: argparse.Namespace) -> int:
     except (ValueError, FileNotFoundError) as exc:
         print(f"w2vla-train: error: {exc}", file=sys.stderr)
         return 2
-    print(json.dumps({k: summary[k] for k in ("recipe", "checkpoint", "steps", "seed", "cpu_s_this_run", "stages")}))
+    keys = ("recipe", "checkpoint", "steps", "seed", "wall_s", "cpu_s", "cpu_s_this_run", "stages")
+    print(json.dumps({k: summary[k] for k in keys}))
     return 0
 
 

@@ -18,12 +18,12 @@ and shape; a state encoder a stage adds starts fresh), with seed ``--seed + seed
 trains on the dataset's first N episodes. When every stage is done the last one's servable files (``config.json``,
 ``model.safetensors``, ``vlm/``, ``tokenizer/``, ``normalization.json``) are copied to ``OUT``, which
 ``w2vla-serve --ckpt OUT`` loads, and ``OUT/recipe.json`` records the stages, their configs, seeds, wall and CPU
-time.
+time (each stage's over all of its runs: an interrupted stage's earlier runs count as its saved state records them).
 
 Interrupted runs continue: a finished stage (its ``recipe_stage.json`` matches the config it would train now) is
 skipped, an unfinished one resumes from its ``trainer_state``. A stage folder holding a different config is refused
 (pass another ``--out``). Before each stage one line on stderr gives the stage, its steps, the steps done and left,
-and an ETA from the seconds per step measured so far; each stage shows the trainer's own progress bar.
+and an ETA from the seconds per step of the stages done (over all their runs); each stage shows the trainer's own progress bar.
 """
 
 from __future__ import annotations
@@ -33,13 +33,12 @@ import json
 import logging
 import shutil
 import sys
-import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from w2vla_core.train.trainer import TrainConfig
+from w2vla_core.train.trainer import TrainConfig, process_cpu_s
 
 __all__ = [
     "RECIPE_DIR",
@@ -188,14 +187,6 @@ def _stage_record(tc: TrainConfig) -> dict[str, Any]:
     return d
 
 
-def _cpu_s() -> float:
-    import resource
-
-    own = resource.getrusage(resource.RUSAGE_SELF)
-    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
-    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
-
-
 def _fmt_s(s: float) -> str:
     s = max(0.0, s)
     return f"{int(s // 3600)}h{int(s % 3600 // 60):02d}m" if s >= 3600 else f"{int(s // 60)}m{int(s % 60):02d}s"
@@ -241,7 +232,7 @@ def run_recipe(
     out = Path(out)
     cfgs = stage_configs(recipe, dataset, out, seed=seed, overrides=overrides)
     total = sum(tc.steps for tc in cfgs)
-    done_steps, t_run, cpu0 = 0, 0.0, _cpu_s()
+    cpu0 = process_cpu_s()
     rows: list[dict[str, Any]] = []
     for i, (stage, tc) in enumerate(zip(recipe.stages, cfgs, strict=True)):
         sdir = Path(tc.out)
@@ -258,28 +249,28 @@ def run_recipe(
                     "pass another --out"
                 )
             say(f"[recipe {recipe.name}] stage {i + 1}/{len(cfgs)} {stage.name!r}: done, skipped")
-            done_steps += tc.steps
             rows.append(have["row"])
             continue
         resume = "auto" if (sdir / "trainer_state").exists() else None
+        done_steps = sum(r["steps"] for r in rows)
         left = total - done_steps
-        eta = f", ETA {_fmt_s(left * t_run / done_steps)}" if done_steps and t_run > 0 else ""
+        # Seconds per step of the stages done, over all their runs (a skipped or resumed stage included).
+        spent = sum(float(r.get("wall_s") or 0.0) for r in rows)
+        eta = f", ETA {_fmt_s(left * spent / done_steps)}" if done_steps and spent > 0 else ""
         say(
             f"[recipe {recipe.name}] stage {i + 1}/{len(cfgs)} {stage.name!r}: {tc.steps} steps "
             f"({done_steps} of {total} done, {left} left{eta}){' resuming' if resume else ''} -> {sdir}"
         )
-        t0, c0 = time.monotonic(), _cpu_s()
         result = train(dataclasses.replace(tc, resume=resume))
-        wall, cpu = time.monotonic() - t0, _cpu_s() - c0
-        t_run += wall
-        done_steps += tc.steps
         row = {
             "stage": stage.name,
             "steps": tc.steps,
             "seed": tc.seed,
             "init_weights": tc.init_weights,
-            "wall_s": round(wall, 1),
-            "cpu_s": round(cpu, 1),
+            # Over every run of the stage (the runs before a resume as their saved state records them).
+            "wall_s": result.total_wall_s,
+            "cpu_s": result.total_cpu_s,
+            "times_complete": result.totals_complete,
             "losses": result.losses,
         }
         rows.append(row)
@@ -292,7 +283,11 @@ def run_recipe(
         "seed": int(seed),
         "checkpoint": str(out),
         "steps": total,
-        "cpu_s_this_run": round(_cpu_s() - cpu0, 1),
+        "wall_s": round(sum(float(r.get("wall_s") or 0.0) for r in rows), 1),
+        "cpu_s": round(sum(float(r.get("cpu_s") or 0.0) for r in rows), 1),
+        # A row written before stages recorded their time over interruptions counts as unknown.
+        "times_complete": all(r.get("times_complete", False) for r in rows),
+        "cpu_s_this_run": round(process_cpu_s() - cpu0, 1),
         "stages": rows,
         "configs": [_stage_record(tc) for tc in cfgs],
     }

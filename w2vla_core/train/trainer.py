@@ -16,7 +16,8 @@ Output folder ``OUT``:
     OUT/config.json, model.safetensors, vlm/, tokenizer/, normalization.json   the final checkpoint (w2vla-serve --ckpt OUT)
     OUT/checkpoints/step-0001000/                  periodic checkpoints (same layout; the last `keep_checkpoints`)
     OUT/trainer_state/                             Accelerate state (model, optimizer, scheduler, RNG per rank) +
-                                                   progress.json (step); `resume` continues from here
+                                                   progress.json (step; wall and CPU seconds of every run that
+                                                   led to this state); `resume` continues from here
     OUT/metrics.jsonl                              one JSON object per logged step
     OUT/eval_wrist.json                            wrist predictor vs copy-the-current-latent (with eval_wrist)
     OUT/tb/                                        TensorBoard events (when tensorboard is installed)
@@ -60,6 +61,7 @@ __all__ = [
     "build_model_config",
     "check_weights_source",
     "fp32_master_weights",
+    "process_cpu_s",
     "resolve_mixed_precision",
     "train",
 ]
@@ -244,8 +246,14 @@ class TrainResult:
     model: Any
     # The model config used (control_hz = dataset fps, dataset action dim, lambda_cot as trained).
     model_config: W2VLAConfig
-    # Seconds spent in the training loop.
+    # Seconds spent in the training loop of this call.
     wall_s: float = 0.0
+    # Wall and CPU seconds (this process and its reaped children, setup included) of every run that led to this
+    # checkpoint: the runs before a resume, as their saved state records, plus this call.
+    total_wall_s: float = 0.0
+    total_cpu_s: float = 0.0
+    # False when a resumed state predates time records, so the totals count from that resume only.
+    totals_complete: bool = True
 
 
 # ----------------------------------------------------------------------------------------------------- config
@@ -488,6 +496,7 @@ def train(tc: TrainConfig) -> TrainResult:
 
     if not tc.dataset:
         raise ValueError("train.dataset: expected a LeRobot v3 dataset folder, got ''")
+    clock = _RunClock()
     check_weights_source(tc)
     if tc.device == "cuda" and not torch.cuda.is_available():
         raise ValueError("train.device: 'cuda' requested but torch sees no CUDA device")
@@ -587,6 +596,7 @@ def train(tc: TrainConfig) -> TrainResult:
             )
         accelerator.load_state(str(resume_dir))
         start = int(progress["step"])
+        clock.resume_from(progress)
         _reset_schedule(scheduler, ocfg)
         logger.info("resumed from %s at step %d", resume_dir, start)
     else:
@@ -667,7 +677,7 @@ def train(tc: TrainConfig) -> TrainResult:
         return {k: float(v) for k, v in zip(LOSS_KEYS, t.tolist(), strict=True)}
 
     def save(step: int, final: bool, losses: dict[str, float | None]) -> None:
-        _save_trainer_state(accelerator, out, step, tc)
+        _save_trainer_state(accelerator, out, step, tc, clock.totals())
         state_dict = accelerator.get_state_dict(model) if accelerator.distributed_type == DistributedType.FSDP else None
         if main:
             target = out if final else out / "checkpoints" / f"step-{step:07d}"
@@ -784,6 +794,7 @@ def train(tc: TrainConfig) -> TrainResult:
         model=unwrapped,
         model_config=cfg,
         wall_s=wall,
+        **clock.result_fields(),
     )
 
 
@@ -808,8 +819,48 @@ def _reset_schedule(scheduler, ocfg: OptimConfig) -> None:
 
 
 # ----------------------------------------------------------------------------------------------------- saving
-def _save_trainer_state(accelerator, out: Path, step: int, tc: TrainConfig) -> None:
-    """Accelerate state into OUT/trainer_state (written to a temporary folder, then swapped in)."""
+def process_cpu_s() -> float:
+    """CPU seconds (user + system) of this process and of its children that have been waited for."""
+    import resource
+
+    own = resource.getrusage(resource.RUSAGE_SELF)
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+
+class _RunClock:
+    """Wall and CPU seconds of one output folder's training, summed over its runs: a resume adds the seconds that
+    the saved state records (``wall_s``, ``cpu_s`` in progress.json) to this call's. The work of an interrupted run
+    after its last save is redone, not counted."""
+
+    def __init__(self) -> None:
+        self._wall0, self._cpu0 = time.monotonic(), process_cpu_s()
+        self._prior_wall = self._prior_cpu = 0.0
+        self.complete = True
+
+    def resume_from(self, progress: Mapping[str, Any]) -> None:
+        if "wall_s" in progress and "cpu_s" in progress:
+            self._prior_wall, self._prior_cpu = float(progress["wall_s"]), float(progress["cpu_s"])
+        else:
+            self.complete = False
+            logger.warning("resume: the saved state records no wall/CPU seconds; the run's totals count from here")
+
+    def totals(self) -> dict[str, float]:
+        return {
+            "wall_s": round(self._prior_wall + time.monotonic() - self._wall0, 1),
+            "cpu_s": round(self._prior_cpu + process_cpu_s() - self._cpu0, 1),
+        }
+
+    def result_fields(self) -> dict[str, Any]:
+        t = self.totals()
+        return {"total_wall_s": t["wall_s"], "total_cpu_s": t["cpu_s"], "totals_complete": self.complete}
+
+
+def _save_trainer_state(
+    accelerator, out: Path, step: int, tc: TrainConfig, totals: Mapping[str, float] | None = None
+) -> None:
+    """Accelerate state into OUT/trainer_state (written to a temporary folder, then swapped in); progress.json
+    records the step and the run's wall/CPU totals so far (`totals`)."""
     final_dir = out / STATE_DIR
     tmp = out / (STATE_DIR + ".tmp")
     if accelerator.is_main_process and tmp.exists():
@@ -820,7 +871,14 @@ def _save_trainer_state(accelerator, out: Path, step: int, tc: TrainConfig) -> N
     if accelerator.is_main_process:
         (tmp / PROGRESS_FILE).write_text(
             json.dumps(
-                {"step": step, "world_size": accelerator.num_processes, "seed": tc.seed, "time": time.time()}, indent=2
+                {
+                    "step": step,
+                    "world_size": accelerator.num_processes,
+                    "seed": tc.seed,
+                    "time": time.time(),
+                    **(totals or {}),
+                },
+                indent=2,
             )
         )
         old = out / (STATE_DIR + ".old")
