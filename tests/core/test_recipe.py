@@ -89,7 +89,8 @@ def test_a_resumed_stage_counts_its_earlier_runs_and_the_eta_uses_every_stage_do
     lines: list[str] = []
     summary = rc.run_recipe(recipe, root, out, seed=5, overrides={"progress": False}, say=lines.append)
     first, second = summary["stages"]
-    assert "resuming" in lines[0]
+    # the resumed stage's saved step is done, and its recorded 1,000 s price the 3 steps left
+    assert "(1 of 4 done, 3 left, ETA 50m00s) resuming at step 1" in lines[0], lines[0]
     assert 1000.0 < first["wall_s"] < 1600.0 and 900.0 < first["cpu_s"] < 1500.0 and first["times_complete"]
     assert summary["cpu_s"] == pytest.approx(first["cpu_s"] + second["cpu_s"], abs=0.2)
     # 2 steps left at the first stage's ~500 s per step, its earlier run included: ETA about 16-20 minutes

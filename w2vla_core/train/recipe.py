@@ -22,8 +22,9 @@ time (each stage's over all of its runs: an interrupted stage's earlier runs cou
 
 Interrupted runs continue: a finished stage (its ``recipe_stage.json`` matches the config it would train now) is
 skipped, an unfinished one resumes from its ``trainer_state``. A stage folder holding a different config is refused
-(pass another ``--out``). Before each stage one line on stderr gives the stage, its steps, the steps done and left,
-and an ETA from the seconds per step of the stages done (over all their runs); each stage shows the trainer's own progress bar.
+(pass another ``--out``). Before each stage one line on stderr gives the stage, its steps, the steps done and left
+(a resumed stage's saved steps count as done) and an ETA from the seconds per step of the work done (over all its
+runs); each stage shows the trainer's own progress bar.
 """
 
 from __future__ import annotations
@@ -38,7 +39,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from w2vla_core.train.trainer import TrainConfig, process_cpu_s
+from w2vla_core.train.trainer import PROGRESS_FILE, STATE_DIR, TrainConfig, process_cpu_s
 
 __all__ = [
     "RECIPE_DIR",
@@ -192,6 +193,21 @@ def _fmt_s(s: float) -> str:
     return f"{int(s // 3600)}h{int(s % 3600 // 60):02d}m" if s >= 3600 else f"{int(s // 60)}m{int(s % 60):02d}s"
 
 
+def _sum(rows: Sequence[Mapping[str, Any]], key: str) -> float:
+    """Sum of a stage-row field, a missing or null value counting 0 (rows from before stages recorded times)."""
+    return sum(float(r.get(key) or 0.0) for r in rows)
+
+
+def _saved_progress(stage_dir: Path) -> tuple[int, float]:
+    """(steps, wall seconds) that an interrupted stage's trainer_state/progress.json records; (0, 0.0) when it is
+    missing or unreadable (the trainer then reports the problem itself when it resumes)."""
+    try:
+        prog = json.loads((stage_dir / STATE_DIR / PROGRESS_FILE).read_text())
+        return max(0, int(prog.get("step", 0))), float(prog.get("wall_s") or 0.0)
+    except (OSError, ValueError, TypeError, AttributeError):
+        return 0, 0.0
+
+
 def copy_servable(run: str | Path, dst: str | Path) -> Path:
     """Copy the servable files of a `w2vla-train` output folder (`SERVABLE`; never trainer_state/ or checkpoints/)
     into `dst`, replacing those already there, world-readable (safetensors writes 0600: a server running as another
@@ -252,14 +268,20 @@ def run_recipe(
             rows.append(have["row"])
             continue
         resume = "auto" if (sdir / "trainer_state").exists() else None
-        done_steps = sum(r["steps"] for r in rows)
+        # A resumed stage's saved steps are done, and the seconds its saved state records paid for them.
+        saved_steps, saved_wall = _saved_progress(sdir) if resume else (0, 0.0)
+        done_steps = sum(r["steps"] for r in rows) + saved_steps
         left = total - done_steps
-        # Seconds per step of the stages done, over all their runs (a skipped or resumed stage included).
-        spent = sum(float(r.get("wall_s") or 0.0) for r in rows)
-        eta = f", ETA {_fmt_s(left * spent / done_steps)}" if done_steps and spent > 0 else ""
+        # Seconds per step of the work done whose time is known, over all its runs (skipped and resumed stages
+        # included; a row or saved state from before times were recorded has none).
+        timed = [(r["steps"], float(r.get("wall_s") or 0.0)) for r in rows] + [(saved_steps, saved_wall)]
+        timed_steps = sum(n for n, w in timed if w > 0)
+        spent = sum(w for _, w in timed)
+        eta = f", ETA {_fmt_s(left * spent / timed_steps)}" if timed_steps and spent > 0 else ""
         say(
             f"[recipe {recipe.name}] stage {i + 1}/{len(cfgs)} {stage.name!r}: {tc.steps} steps "
-            f"({done_steps} of {total} done, {left} left{eta}){' resuming' if resume else ''} -> {sdir}"
+            f"({done_steps} of {total} done, {left} left{eta})"
+            f"{f' resuming at step {saved_steps}' if resume else ''} -> {sdir}"
         )
         result = train(dataclasses.replace(tc, resume=resume))
         row = {
@@ -283,8 +305,8 @@ def run_recipe(
         "seed": int(seed),
         "checkpoint": str(out),
         "steps": total,
-        "wall_s": round(sum(float(r.get("wall_s") or 0.0) for r in rows), 1),
-        "cpu_s": round(sum(float(r.get("cpu_s") or 0.0) for r in rows), 1),
+        "wall_s": round(_sum(rows, "wall_s"), 1),
+        "cpu_s": round(_sum(rows, "cpu_s"), 1),
         # A row written before stages recorded their time over interruptions counts as unknown.
         "times_complete": all(r.get("times_complete", False) for r in rows),
         "cpu_s_this_run": round(process_cpu_s() - cpu0, 1),

@@ -55,6 +55,8 @@ from w2vla_core.train.sampler import ShardedBatchSampler
 logger = logging.getLogger(__name__)
 
 __all__ = [
+    "PROGRESS_FILE",
+    "STATE_DIR",
     "TrainConfig",
     "TrainResult",
     "base_model_config",
