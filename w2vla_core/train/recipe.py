@@ -267,7 +267,7 @@ def run_recipe(
             say(f"[recipe {recipe.name}] stage {i + 1}/{len(cfgs)} {stage.name!r}: done, skipped")
             rows.append(have["row"])
             continue
-        resume = "auto" if (sdir / "trainer_state").exists() else None
+        resume = "auto" if (sdir / STATE_DIR).exists() else None
         # A resumed stage's saved steps are done, and the seconds its saved state records paid for them.
         saved_steps, saved_wall = _saved_progress(sdir) if resume else (0, 0.0)
         done_steps = sum(r["steps"] for r in rows) + saved_steps
