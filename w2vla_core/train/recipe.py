@@ -267,7 +267,8 @@ def run_recipe(
             say(f"[recipe {recipe.name}] stage {i + 1}/{len(cfgs)} {stage.name!r}: done, skipped")
             rows.append(have["row"])
             continue
-        resume = "auto" if (sdir / STATE_DIR).exists() else None
+        # The trainer's own "auto" rule: a trainer_state holding progress.json is resumed, anything else is not.
+        resume = "auto" if (sdir / STATE_DIR / PROGRESS_FILE).is_file() else None
         # A resumed stage's saved steps are done, and the seconds its saved state records paid for them.
         saved_steps, saved_wall = _saved_progress(sdir) if resume else (0, 0.0)
         done_steps = sum(r["steps"] for r in rows) + saved_steps
