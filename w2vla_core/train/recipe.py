@@ -39,7 +39,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from w2vla_core.train.trainer import PROGRESS_FILE, STATE_DIR, TrainConfig, process_cpu_s
+from w2vla_core.train.trainer import PROGRESS_FILE, TrainConfig, process_cpu_s, saved_state
 
 __all__ = [
     "RECIPE_DIR",
@@ -198,11 +198,11 @@ def _sum(rows: Sequence[Mapping[str, Any]], key: str) -> float:
     return sum(float(r.get(key) or 0.0) for r in rows)
 
 
-def _saved_progress(stage_dir: Path) -> tuple[int, float]:
-    """(steps, wall seconds) that an interrupted stage's trainer_state/progress.json records; (0, 0.0) when it is
-    missing or unreadable (the trainer then reports the problem itself when it resumes)."""
+def _saved_progress(state: Path) -> tuple[int, float]:
+    """(steps, wall seconds) that an interrupted stage's saved state (trainer_state/) records in its progress.json;
+    (0, 0.0) when it is unreadable (the trainer then reports the problem itself when it resumes)."""
     try:
-        prog = json.loads((stage_dir / STATE_DIR / PROGRESS_FILE).read_text())
+        prog = json.loads((state / PROGRESS_FILE).read_text())
         return max(0, int(prog.get("step", 0))), float(prog.get("wall_s") or 0.0)
     except (OSError, ValueError, TypeError, AttributeError):
         return 0, 0.0
@@ -267,10 +267,10 @@ def run_recipe(
             say(f"[recipe {recipe.name}] stage {i + 1}/{len(cfgs)} {stage.name!r}: done, skipped")
             rows.append(have["row"])
             continue
-        # The trainer's own "auto" rule: a trainer_state holding progress.json is resumed, anything else is not.
-        resume = "auto" if (sdir / STATE_DIR / PROGRESS_FILE).is_file() else None
-        # A resumed stage's saved steps are done, and the seconds its saved state records paid for them.
-        saved_steps, saved_wall = _saved_progress(sdir) if resume else (0, 0.0)
+        # Resumed by the trainer's own "auto" rule; its saved steps are done, paid for by the seconds it records.
+        state = saved_state(sdir)
+        resume = "auto" if state is not None else None
+        saved_steps, saved_wall = _saved_progress(state) if state is not None else (0, 0.0)
         done_steps = sum(r["steps"] for r in rows) + saved_steps
         left = total - done_steps
         # Seconds per step of the work done whose time is known, over all its runs (skipped and resumed stages

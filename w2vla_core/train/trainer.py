@@ -65,6 +65,7 @@ __all__ = [
     "fp32_master_weights",
     "process_cpu_s",
     "resolve_mixed_precision",
+    "saved_state",
     "train",
 ]
 
@@ -418,15 +419,20 @@ def _collate_indexed(samples):
     return collate(samples), [int(s["index"]) for s in samples]
 
 
+def saved_state(run: str | Path) -> Path | None:
+    """`run`/trainer_state when it holds a resumable state (its progress.json), else None: what `resume="auto"`
+    resumes."""
+    p = Path(run) / STATE_DIR
+    return p if (p / PROGRESS_FILE).is_file() else None
+
+
 def _resolve_resume(tc: TrainConfig) -> Path | None:
     if tc.resume is None:
         return None
     if tc.resume == "auto":
-        p = Path(tc.out) / STATE_DIR
-        return p if (p / PROGRESS_FILE).is_file() else None
+        return saved_state(tc.out)
     p = Path(tc.resume)
-    if (p / STATE_DIR / PROGRESS_FILE).is_file():
-        p = p / STATE_DIR
+    p = saved_state(p) or p
     if not (p / PROGRESS_FILE).is_file():
         raise FileNotFoundError(
             f"resume: expected a trainer_state folder with {PROGRESS_FILE} (or a run folder "
@@ -602,7 +608,7 @@ def train(tc: TrainConfig) -> TrainResult:
         _reset_schedule(scheduler, ocfg)
         logger.info("resumed from %s at step %d", resume_dir, start)
     else:
-        if (out / STATE_DIR / PROGRESS_FILE).is_file() and tc.resume is None:
+        if tc.resume is None and saved_state(out) is not None:
             logger.warning(
                 "%s holds a previous run's trainer state; starting a fresh run over it (pass --resume "
                 "to continue that one)",
