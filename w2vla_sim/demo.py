@@ -15,11 +15,14 @@ It prints one line per episode, then the success rate and action rate, and ends 
     {"success_rate": 0.9, "episodes": 10, "actions_per_s": 290.5, ...}
 
 ``--ckpt DIR`` demos another checkpoint; ``--server HOST:PORT`` uses a server that is already running instead.
+``--seed N`` seeds the server's flow-matching noise and gives every episode its own session, so a run with
+``--latency-ms`` repeats exactly (two checkpoints compared on the same seed see the same noise per layout and step).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import os
@@ -63,6 +66,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="torch intra-op threads of the in-process server (default 1: on a small shared CPU, more "
         "threads than free cores stall OpenMP and multiply the latency; 0 = torch's default)",
     )
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=None,
+        help="seed the in-process server's flow-matching noise (from seed, session id and step) and run each "
+        "episode in its own session (--session-prefix, default w2vla-demo): with --latency-ms the whole run "
+        "repeats exactly (default: fresh noise every run)",
+    )
     add_eval_arguments(p, episodes=DEFAULT_EPISODES)
     p.add_argument("--log-level", default="WARNING")
     return p
@@ -73,6 +84,13 @@ def run(args: argparse.Namespace) -> dict:
     from w2vla_sim.eval import config_from_args, evaluate
 
     cfg = config_from_args(args)
+    if args.seed is not None and args.server:
+        raise ValueError(
+            "--seed: seeds the in-process server; for a running one, start it with w2vla-serve --seed N and "
+            "pass --session-prefix"
+        )
+    if args.seed is not None and not cfg.session_prefix:
+        cfg = dataclasses.replace(cfg, session_prefix="w2vla-demo")
     pr = None if args.quiet else (lambda s: print(s, flush=True))
     if args.server:
         with W2VLAClient(args.server, "grpc", timeout_s=30.0) as client:
@@ -91,7 +109,7 @@ def run(args: argparse.Namespace) -> dict:
             f"{torch.get_num_threads()} torch thread(s))"
         )
     with (
-        start_server(ckpt=ckpt, transports=("grpc",), device=args.device) as srv,
+        start_server(ckpt=ckpt, transports=("grpc",), device=args.device, seed=args.seed) as srv,
         W2VLAClient(srv.grpc_address, "grpc", timeout_s=30.0) as client,
     ):
         client.connect()
@@ -99,6 +117,8 @@ def run(args: argparse.Namespace) -> dict:
     summary["checkpoint"] = str(ckpt)
     summary["server"] = "in-process w2vla_server (gRPC, 127.0.0.1)"
     summary["server_threads"] = torch.get_num_threads()
+    summary["server_seed"] = args.seed
+    summary["session_prefix"] = cfg.session_prefix or None
     return summary
 
 

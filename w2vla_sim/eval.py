@@ -65,6 +65,7 @@ import json
 import logging
 import math
 import os
+import re
 import sys
 import threading
 import time
@@ -86,6 +87,8 @@ DEFAULT_MAX_STEPS = 500
 BLENDS = ("crossfade", "rtc", "none")
 RTC_MODES = tuple(m for m in WIRE_RTC_MODES if m != "off")  # "off" is --blend crossfade / none
 HISTORY_PACES = ("playback", "ticks")
+# A session id is 1-64 of [A-Za-z0-9_-] (the server's rule); a prefix of 59 leaves room for "-<layout>" (< 1000).
+_SESSION_PREFIX = re.compile(r"[A-Za-z0-9_-]{1,59}")
 
 
 # ----------------------------------------------------------------------------------------------- layouts
@@ -129,10 +132,11 @@ class SimLatencyPolicy:
     request of an episode is not charged (the robot waits for it at rest).
     """
 
-    def __init__(self, client: Any, clock: Any, latency_s: float | None = None) -> None:
+    def __init__(self, client: Any, clock: Any, latency_s: float | None = None, session_id: str | None = None) -> None:
         self.client = client
         self.clock = clock
         self.latency_s = latency_s
+        self.session_id = session_id  # reset() moves the client to this session (None: resets the current one)
         self.metadata = client.metadata
         self.first = True
         self.wall_latencies: list[float] = []  # every chunk request of this episode, seconds
@@ -155,7 +159,10 @@ class SimLatencyPolicy:
         return chunk
 
     def reset(self) -> None:
-        self.client.reset()
+        if self.session_id is None:
+            self.client.reset()
+        else:
+            self.client.reset(session_id=self.session_id)
 
 
 class FrameFeeder:
@@ -219,6 +226,10 @@ class EvalConfig:
     results: str | None = None
     # Continue the run in `results`: episodes already there are not run again (the run must be the same one).
     resume: bool = False
+    # Each episode runs in its own session "<prefix>-<layout>" (client-chosen id); "" = one server-assigned session
+    # reset per episode. With a server started with --seed (noise from seed, session id and step) an episode's
+    # replies are then the same in every run: with a fixed latency the whole evaluation repeats exactly.
+    session_prefix: str = ""
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
@@ -241,6 +252,12 @@ class EvalConfig:
             raise ValueError(f"execution_steps: expected >= 1 (or None: as late as safe), got {self.execution_steps}")
         if self.history_pace not in HISTORY_PACES:
             raise ValueError(f"history_pace: expected one of {HISTORY_PACES}, got {self.history_pace!r}")
+        if self.session_prefix and not _SESSION_PREFIX.fullmatch(self.session_prefix):
+            raise ValueError(f"session_prefix: expected 1-59 letters, digits, '-' or '_', got {self.session_prefix!r}")
+
+    def session_for(self, seed: int) -> str | None:
+        """The session id an episode on layout ``seed`` runs in (None: the client's session, reset)."""
+        return f"{self.session_prefix}-{seed}" if self.session_prefix else None
 
 
 @dataclass
@@ -423,7 +440,7 @@ def run_episode(
         )
     t0 = time.perf_counter()
     clock = SimClock(hz)
-    policy = SimLatencyPolicy(client, clock, cfg.latency_s)
+    policy = SimLatencyPolicy(client, clock, cfg.latency_s, cfg.session_for(seed))
     feeder = FrameFeeder()
     ctrl = RealtimeController(
         policy,
@@ -560,6 +577,8 @@ def evaluate(
     }
     if cfg.blend == "rtc":
         run_id["rtc_mode"] = cfg.rtc_mode
+    if cfg.session_prefix:
+        run_id["session_prefix"] = cfg.session_prefix
     done, out = _open_results(cfg, run_id)
     video = VideoWriter(cfg.video, spec.fps, cfg.video_scale) if cfg.video else None
     results: list[EpisodeResult] = []
@@ -848,6 +867,13 @@ def add_eval_arguments(p: argparse.ArgumentParser, episodes: int = 10) -> None:
         help="JSON lines: the run, then one line per episode as it ends (an interrupted run can be resumed)",
     )
     p.add_argument("--resume", action="store_true", help="continue the run in --results (finished episodes are kept)")
+    p.add_argument(
+        "--session-prefix",
+        default="",
+        metavar="PREFIX",
+        help="run each episode in its own session PREFIX-<layout>: against a server started with --seed, every "
+        "episode's replies repeat from run to run (default: one server-assigned session, reset per episode)",
+    )
     p.add_argument("--quiet", action="store_true", help="only the final JSON line")
 
 
@@ -871,6 +897,7 @@ def config_from_args(a: argparse.Namespace) -> EvalConfig:
         video_episodes=a.video_episodes,
         results=a.results,
         resume=a.resume,
+        session_prefix=a.session_prefix,
     )
 
 

@@ -128,6 +128,7 @@ def evaluate_mt10(
             results=str(outdir / "episodes" / f"{task}.jsonl"),
             resume=resume,
             video=str(outdir / "videos" / f"{task}{suffix}") if suffix else None,
+            session_prefix=f"{cfg.session_prefix}-{task.removesuffix('-v3')}" if cfg.session_prefix else "",
         )
         if tcfg.video:
             Path(tcfg.video).parent.mkdir(parents=True, exist_ok=True)

@@ -187,10 +187,26 @@ class W2VLAClient:
                 self._open_session(self.timeout_s)
         return self
 
-    def reset(self) -> None:
-        """Start a new episode: the server forgets this session's wrist history; the next step is 0."""
+    def reset(self, session_id: Optional[str] = None) -> None:
+        """Start a new episode: the server forgets this session's wrist history; the next step is 0.
+
+        With `session_id` (letters, digits, '-', '_'; at most 64), the episode runs in that session instead: the
+        current one is closed (best effort) and the next act opens `session_id` (or resets it, if the server
+        already has it). A server started with `--seed` derives a request's noise from (seed, session id, step),
+        so one id per episode (say, per evaluation layout) makes every episode's replies reproducible.
+        """
         with self._lock:
             self._check_open()
+            if session_id is not None and not session_id:
+                raise ValueError("session_id: expected a non-empty id (or None: keep the current session), got ''")
+            if session_id is not None and session_id != self._sid:
+                if self._session is not None:
+                    try:
+                        self._transport.close_session(self._sid, min(self.timeout_s, 2.0))
+                    except errors.W2VLAError as e:
+                        log.debug("reset: closing session %s failed: %s", self._sid, e)
+                self._requested_sid, self._sid, self._session, self._step = session_id, "", None, 0
+                return
             if self._session is None:
                 self._step = 0
                 return

@@ -111,6 +111,36 @@ def test_metadata_act_dict_and_observation_reset(srv, transport):
 
 
 @pytest.mark.parametrize("transport", TRANSPORTS)
+def test_reset_with_a_session_id_runs_the_next_episode_in_that_session(srv, transport):
+    """reset(session_id=...) closes the current session and opens the named one at step 0. This server has a seed
+    (0): a request's noise comes from (seed, session id, step), so the same id repeats the same chunk and another id
+    gives another; that is what makes a seeded evaluation repeat (w2vla-demo --seed, w2vla-eval --session-prefix)."""
+    md = srv.metadata
+    obs = {"images": camera_frames(md), "state": np.zeros(md.state_dim, np.float32)}
+    ep_a, ep_b = f"episode-a-{transport}", f"episode-b-{transport}"
+    with make_client(srv, transport) as c:
+        c.act(obs)
+        c.act(obs)
+        first = c.session_id
+        c.reset(session_id=ep_a)
+        assert c.step == 0 and first not in srv.engine.sessions.ids()  # the old session was closed
+        a = c.act(obs)
+        assert a.session_id == c.session_id == ep_a and a.start_step == 0 and not a.session_recreated
+        c.act(obs)
+        c.reset(session_id=ep_b)
+        b = c.act(obs)
+        c.reset(session_id=ep_a)
+        again = c.act(obs)
+        assert again.session_id == ep_a and again.start_step == 0
+        c.reset(session_id=ep_a)  # the current id: a plain reset of this session
+        assert c.step == 0 and c.session_id == ep_a and c.act(obs).start_step == 0
+        with pytest.raises(ValueError, match="session_id: expected a non-empty id"):
+            c.reset(session_id="")
+    np.testing.assert_allclose(again.actions, a.actions, atol=1e-6)
+    assert not np.allclose(b.actions, a.actions, atol=1e-3)  # the session id is in the noise
+
+
+@pytest.mark.parametrize("transport", TRANSPORTS)
 def test_typed_errors(srv, transport):
     md = srv.metadata
     imgs = camera_frames(md)

@@ -213,6 +213,90 @@ def test_every_frame_reaches_the_server_once_in_order(server):
     assert len(server_ms) == len(lats) and all(m > 0 for m in server_ms)
 
 
+class _RecordingEnv:
+    """The env, with every action it was given kept (what the controller actually played)."""
+
+    def __init__(self, env):
+        self.env, self.actions = env, []
+
+    def __getattr__(self, name):
+        return getattr(self.env, name)
+
+    def step(self, action):
+        self.actions.append(np.array(action, np.float32))
+        return self.env.step(action)
+
+
+@needs_ckpt
+def test_a_seeded_server_and_per_layout_sessions_repeat_an_episode_exactly():
+    """Reruns of one evaluation moved by a few episodes in 100: the server drew its flow-matching noise from
+    os.urandom, and even a seeded server keys the noise on the session id, which each run's client got fresh from
+    the server. With a session per layout (EvalConfig.session_prefix; w2vla-demo --seed sets it and the server's
+    seed), a new client (a new run) plays an episode at a fixed latency again action for action; another prefix
+    changes the noise, so the equality is not an artefact of a noise-free model."""
+    import torch
+
+    from w2vla_client import W2VLAClient
+    from w2vla_server.testing import start_server
+    from w2vla_sim.envs import make_env
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    env = _RecordingEnv(make_env(ev.DEFAULT_ENV, size=64, max_episode_steps=40))
+    played = {}
+    runs = (("first", "repeat"), ("again", "repeat"), ("other", "other"), ("unnamed", ""), ("unnamed again", ""))
+    try:
+        with start_server(ckpt=ASSET, transports=("grpc",), seed=5) as srv:
+            for run, prefix in runs:
+                cfg = ev.EvalConfig(episodes=1, max_steps=40, latency_s=0.02, session_prefix=prefix)
+                env.actions = []
+                with W2VLAClient(srv.grpc_address, timeout_s=30.0) as client:
+                    client.connect()
+                    res, _, _ = ev.run_episode(env, client, seed=3, cfg=cfg)
+                    assert res.request_errors == 0 and (not prefix or client.session_id == f"{prefix}-3")
+                played[run] = np.stack(env.actions)
+    finally:
+        env.close()
+        torch.set_num_threads(threads)
+    assert played["first"].shape == (40, 4)
+    np.testing.assert_array_equal(played["again"], played["first"])
+    assert not np.allclose(played["other"], played["first"], atol=1e-4)
+    assert not np.allclose(played["unnamed again"], played["unnamed"], atol=1e-4)  # what reruns did before
+
+
+def test_session_prefix_is_checked_and_names_the_run():
+    assert ev.EvalConfig(session_prefix="lab_A-1").session_for(7) == "lab_A-1-7"
+    assert ev.EvalConfig().session_for(7) is None
+    for bad in ("has space", "x" * 60, "a/b"):
+        with pytest.raises(ValueError, match="session_prefix: expected 1-59"):
+            ev.EvalConfig(session_prefix=bad)
+    args = ev.build_parser().parse_args(["--session-prefix", "lab"])
+    assert ev.config_from_args(args).session_prefix == "lab"
+
+
+def test_demo_seed_is_refused_with_a_running_server(capsys):
+    from w2vla_sim import demo
+
+    assert demo.main(["--seed", "1", "--server", "127.0.0.1:1", "--quiet"]) == 2
+    assert "w2vla-serve --seed" in capsys.readouterr().err
+
+
+@needs_ckpt
+def test_demo_seed_seeds_its_server_and_names_each_episodes_session(capsys):
+    import torch
+
+    from w2vla_sim import demo
+
+    threads = torch.get_num_threads()
+    try:
+        argv = ["--seed", "4", "--episodes", "1", "--max-steps", "10", "--latency-ms", "20", "--quiet"]
+        assert demo.main(argv) == 0
+    finally:
+        torch.set_num_threads(threads)
+    doc = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert doc["server_seed"] == 4 and doc["session_prefix"] == "w2vla-demo" and doc["request_errors"] == 0
+
+
 def test_the_command_lines_re_plan_every_4_actions_by_default():
     """w2vla-eval, w2vla-demo and w2vla-eval --suite mt10 without --execution-steps played as late as safe (their
     argparse default was None, not EvalConfig's 4), so the documented commands did not run what they described.
