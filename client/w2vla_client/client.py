@@ -14,9 +14,10 @@ What it does for you:
   steps (0, 1, 2, ... within a session); `reset()` starts a new episode at step 0, `close()` (or the `with`
   block) ends the session and the connection.
 * **Images** are resized here with the server's own filter (`w2vla_client.images`), so full camera frames never
-  cross the network: main views to `metadata.image_size`, wrist views to `max(image_size, wrist_image_size)`
-  (the wrist encoder's size, or the VLM's when the model's VLM also sees the wrist view, which the metadata does
-  not tell). Frames already at the size, or smaller, are sent as they are. `resize_images=False` turns this off.
+  cross the network: main views to `metadata.image_size`, wrist views to `wrist_image_size` (the wrist
+  encoder's), or to `max(image_size, wrist_image_size)` when the model's VLM sees the wrist view too
+  (`metadata.vlm_views` names it, or is empty because the server does not say). Frames already at the size, or
+  smaller, are sent as they are. `resize_images=False` turns this off.
 * **Deadlines.** Every call has one (`timeout_s`, or `act(obs, timeout_s=...)`), passed to the server too.
 * **Reconnect.** While the server is unreachable (restart, network), calls are retried with exponential backoff
   (`backoff_s`) for up to `reconnect_timeout_s`. A server that restarted has lost the session: the client creates

@@ -262,8 +262,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--max-sessions-per-client",
         type=int,
         metavar="N",
-        help="live sessions of one client (websockets: per peer address; HTTP, gRPC and Zenoh share one pool "
-        f"for now) (default: a quarter of --max-sessions, {d.sessions_per_client})",
+        help="live sessions of one client (gRPC, HTTP, openpi and StarVLA: per host, one quota across them; Zenoh "
+        f"sessions share one pool) (default: a quarter of --max-sessions, {d.sessions_per_client})",
     )
     e.add_argument(
         "--recreate-sessions",

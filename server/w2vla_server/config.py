@@ -127,8 +127,9 @@ class ServerConfig:
     session_ttl_s: float = 300.0
     # Most live sessions; one more create gets RESOURCE_EXHAUSTED.
     max_sessions: int = 64
-    # Most live sessions of one client (the websocket transports key clients by peer address; transports that
-    # pass no owner share one pool bounded by max_sessions alone); None = max_sessions / 4 (at least 1).
+    # Most live sessions of one client (gRPC, HTTP and the websocket transports key clients by host, one quota
+    # across them; Zenoh passes no owner and shares one pool bounded by max_sessions alone); None = max_sessions / 4
+    # (at least 1).
     max_sessions_per_client: int | None = None
     # An act for an unknown (e.g. evicted) session id creates it afresh (reply flags session_recreated)
     # instead of failing with NOT_FOUND.
