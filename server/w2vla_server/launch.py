@@ -186,6 +186,12 @@ def start_transports(engine: EngineAPI, cfg: ServerConfig) -> dict[str, Any]:
 
     On a failure the ones already started are stopped and TransportError is raised.
     """
+    tls = tls_files(cfg)
+    if tls is not None and any(n in ("grpc", "http", "openpi", "starvla") for n in cfg.enabled_transports()):
+        try:  # here, once: the websocket ports would load the files in their server thread (a traceback)
+            tls.ssl_context()
+        except OSError as e:  # unreadable, not PEM, or a key that is not the certificate's: names the flags
+            raise TransportError(str(e)) from None
     handles: dict[str, Any] = {}
     try:
         for name in cfg.enabled_transports():
@@ -291,6 +297,27 @@ def random_weights_refusal(ckpt: str | None, preset: str, allow_random_init: boo
         f"--preset {preset} without --ckpt would serve random weights (a random Qwen3-VL with the byte-level "
         "tokenizer and a random V-JEPA 2.1): expected --ckpt DIR (a w2vla checkpoint or an official W2-VLA run "
         "directory), or --allow-random-init to serve random weights on purpose (plumbing, benchmarks)"
+    )
+
+
+def load_model_from_args(args: Any, cfg: ServerConfig) -> tuple[Any, str]:
+    """`load_model` with every model flag of `w2vla-serve` (`args` from `args.build_parser`, `cfg` from its
+    `config_from_args`): --ckpt, --preset, --seed, --step, --unnorm-key, --base-vlm, --device, --dtype, and the
+    --allow-random-init refusal first. The one loading path of `w2vla-serve` and `zenoh_fanout serve`.
+
+    Raises ValueError (the refusal, an unknown preset, a bad checkpoint choice) or OSError (unreadable files)."""
+    refusal = random_weights_refusal(args.ckpt, args.preset, args.allow_random_init)
+    if refusal:
+        raise ValueError(refusal)
+    return load_model(
+        args.ckpt,
+        args.preset,
+        seed=0 if args.seed is None else args.seed,
+        step=args.step,
+        unnorm_key=args.unnorm_key,
+        base_vlm=args.base_vlm,
+        device=cfg.device,
+        dtype=cfg.dtype,
     )
 
 

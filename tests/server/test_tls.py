@@ -116,3 +116,20 @@ def test_unreadable_or_mismatched_files_name_the_flag(cert, tmp_path):
     junk.write_text("not a certificate\n")
     with pytest.raises(OSError, match="--tls-cert/--tls-key: .* are not a PEM certificate"):
         TLSFiles(str(junk), cert.key).ssl_context()
+
+
+@pytest.mark.parametrize("port", ["openpi_port", "starvla_port", "grpc_port"])
+def test_bad_files_stop_start_up_in_one_line_naming_the_flags(cert, tmp_path, port):
+    """The websocket ports loaded the certificate in their server thread, so bad files surfaced as a RuntimeError
+    ("did not start") that w2vla-serve printed as a traceback, and gRPC said "cannot listen on" the port.
+    start_transports checks the files once, before any transport starts: a TransportError (w2vla-serve: exit 2,
+    one line) naming --tls-cert/--tls-key."""
+    from w2vla_server.config import ServerConfig
+    from w2vla_server.launch import TransportError, start_transports
+
+    junk = tmp_path / "junk.pem"
+    junk.write_text("not a certificate\n")
+    ports = {"grpc_port": None, "http_port": None, port: 0}
+    cfg = ServerConfig(host="127.0.0.1", tls_cert=str(junk), tls_key=cert.key, **ports)
+    with pytest.raises(TransportError, match=r"--tls-cert/--tls-key: .* are not a PEM certificate"):
+        start_transports(FakeEngine(), cfg)
