@@ -12,7 +12,7 @@ from w2vla_server.args import build_parser, config_from_args
 from w2vla_server.launch import (
     TransportError,
     dependency_error,
-    load_model,
+    load_model_from_args,
     random_weights_refusal,
     start_transports,
     stop_transports,
@@ -71,16 +71,7 @@ def main(argv: list[str] | None = None) -> int:
     from w2vla_server.engine import Engine, describe
 
     try:
-        model, source = load_model(
-            args.ckpt,
-            args.preset,
-            seed=0 if args.seed is None else args.seed,
-            step=args.step,
-            unnorm_key=args.unnorm_key,
-            base_vlm=args.base_vlm,
-            device=cfg.device,
-            dtype=cfg.dtype,
-        )
+        model, source = load_model_from_args(args, cfg)
         engine = Engine(model, cfg)
     except (OSError, ValueError) as e:
         print(f"w2vla-serve: {e}", file=sys.stderr)

@@ -99,3 +99,29 @@ def test_least_loaded_server_wins_when_both_match(fleet):
     finally:
         for s in held:
             servers["a"].engine.close_session(s.session_id)
+
+
+def test_serve_loads_the_model_with_every_w2vla_serve_model_flag(monkeypatch, capsys):
+    """`zenoh_fanout serve` said its other flags were w2vla-serve's, but it loaded with (ckpt, preset, seed) only:
+    --step, --unnorm-key, --base-vlm, --device and --dtype were dropped, and a paper-size preset without --ckpt got
+    random weights where w2vla-serve refuses it. Both now go through launch.load_model_from_args."""
+    from w2vla_server import launch
+
+    calls = []
+
+    def fake_load_model(*args, **kwargs):
+        calls.append((args, kwargs))
+        raise ValueError("stopped here by the test")
+
+    monkeypatch.setattr(launch, "load_model", fake_load_model)
+    base = ["serve", "--router", "tcp/127.0.0.1:1", "--name", "gpu0", "--no-grpc", "--no-http"]
+    flags = ["--ckpt", "/runs/w2vla", "--step", "30000", "--unnorm-key", "libero_10", "--base-vlm", "/vlm"]
+    assert zf.main(base + flags + ["--device", "cpu", "--dtype", "bfloat16", "--seed", "3"]) == 2
+    assert "stopped here by the test" in capsys.readouterr().err
+    ((args, kwargs),) = calls
+    assert args == ("/runs/w2vla", "tiny") and kwargs["seed"] == 3
+    assert (kwargs["step"], kwargs["unnorm_key"], kwargs["base_vlm"]) == (30000, "libero_10", "/vlm")
+    assert (kwargs["device"], kwargs["dtype"]) == ("cpu", "bfloat16")
+    calls.clear()
+    assert zf.main(base + ["--preset", "w2vla-4b"]) == 2  # no --ckpt: refused before anything is built
+    assert "--allow-random-init" in capsys.readouterr().err and calls == []

@@ -183,3 +183,39 @@ def test_config_bounds_and_app_builder_arguments():
     with pytest.raises(ValueError, match="unknown keys"):
         rs.app_builder({"replicas": "2", "bogus": "1"})
     assert rs.replica_tag("abc123.f00d") == "abc123" and rs.replica_tag("f00d") == ""
+
+
+def test_every_replica_loads_the_weights_the_flags_choose(monkeypatch):
+    """`w2vla-serve --ray` dropped --step, --unnorm-key and --base-vlm: each replica loaded (ckpt, preset, seed)
+    only, so an official run directory served its default step and statistics whatever the flags said. They now
+    travel in RayServeConfig (also `serve run ... step=N`) to every replica's load_model."""
+    from w2vla_server import launch
+    from w2vla_server.args import build_parser, config_from_args
+
+    captured = {}
+
+    def fake_deploy(ckpt, replicas, **kw):
+        captured.update(kw, ckpt=ckpt)
+        raise RuntimeError("stopped by the test")
+
+    monkeypatch.setattr(rs, "deploy", fake_deploy)
+    argv = ["--ray", "--ckpt", "/runs/w2", "--step", "30000", "--unnorm-key", "libero_10", "--base-vlm", "/vlm"]
+    args = build_parser().parse_args(argv)
+    with pytest.raises(RuntimeError, match="stopped by the test"):
+        rs.serve_from_cli(args, config_from_args(args))
+    choice = rs.checkpoint_choice(captured["ray_config"])
+    assert captured["ckpt"] == "/runs/w2" and choice == {"step": 30000, "unnorm_key": "libero_10", "base_vlm": "/vlm"}
+    assert rs.checkpoint_choice(rs.RayServeConfig(step=7)) == {"step": 7, "unnorm_key": None, "base_vlm": None}
+
+    calls = []
+
+    def fake_load_model(*a, **kw):
+        calls.append((a, kw))
+        raise ValueError("stopped by the test")
+
+    monkeypatch.setattr(launch, "load_model", fake_load_model)
+    with pytest.raises(ValueError, match="stopped by the test"):
+        rs._load_engine("/runs/w2", "tiny", ServerConfig(device="cpu"), 1.0, choice)
+    ((a, kw),) = calls
+    assert a == ("/runs/w2", "tiny") and kw["step"] == 30000 and kw["unnorm_key"] == "libero_10"
+    assert kw["base_vlm"] == "/vlm" and kw["device"] == "cpu"

@@ -127,6 +127,11 @@ class RayServeConfig:
     recreate_sessions: bool = True
     # Seconds a replica may take to load the model and warm up.
     warmup_timeout_s: float = 600.0
+    # Which weights of `ckpt` every replica loads, as w2vla-serve's --step, --unnorm-key and --base-vlm (an official
+    # W2-VLA run directory: the checkpoint step, the dataset_statistics.json entry, the local Qwen3-VL folder).
+    step: int | None = None
+    unnorm_key: str | None = None
+    base_vlm: str | None = None
     # Ray Serve's per-request access log lines (one INFO line per call and hop; off: they cost time per request).
     access_log: bool = False
 
@@ -291,11 +296,16 @@ class SessionAffinityRouter(MultiplexMixin, ConsistentHashRouter):
 
 
 # ----------------------------------------------------------------------------------------------- replicas
-def _load_engine(ckpt: str | None, preset: str, cfg: ServerConfig, timeout_s: float) -> Any:
+def _load_engine(
+    ckpt: str | None, preset: str, cfg: ServerConfig, timeout_s: float, choice: Mapping[str, Any] | None = None
+) -> Any:
+    """Load the model (`choice`: `step`, `unnorm_key`, `base_vlm` of `RayServeConfig`) and start a ready engine."""
     from w2vla_server.engine import Engine, describe
     from w2vla_server.launch import load_model
 
-    model, source = load_model(ckpt, preset, seed=0 if cfg.seed is None else cfg.seed)
+    model, source = load_model(
+        ckpt, preset, seed=0 if cfg.seed is None else cfg.seed, device=cfg.device, dtype=cfg.dtype, **(choice or {})
+    )
     engine = Engine(model, cfg)
     engine.start(wait=True, timeout=timeout_s)
     if not engine.ready:
@@ -327,6 +337,7 @@ class PolicyReplica:
         torch_threads: int = 1,
         recreate_sessions: bool = True,
         warmup_timeout_s: float = 600.0,
+        choice: Mapping[str, Any] | None = None,
     ) -> None:
         import torch
 
@@ -337,7 +348,9 @@ class PolicyReplica:
         if cfg.device == "auto":
             cfg = replace(cfg, device="cuda" if torch.cuda.is_available() else "cpu")
         self.recreate = bool(recreate_sessions)
-        self.engine = _load_engine(ckpt, preset, replace(cfg, recreate_sessions=self.recreate), warmup_timeout_s)
+        self.engine = _load_engine(
+            ckpt, preset, replace(cfg, recreate_sessions=self.recreate), warmup_timeout_s, choice
+        )
 
     @serve.multiplexed(max_num_models_per_replica=ADVERTISED_SESSIONS_PER_REPLICA)
     async def _advertise(self, session_id: str) -> _SessionSlot:
@@ -791,7 +804,7 @@ def build_app(
             request_router_class=SessionAffinityRouter, request_router_kwargs={"num_virtual_nodes": 100}
         ),
         **scaling,
-    ).bind(ckpt, preset, pcfg, threads, rc.recreate_sessions, rc.warmup_timeout_s)
+    ).bind(ckpt, preset, pcfg, threads, rc.recreate_sessions, rc.warmup_timeout_s, checkpoint_choice(rc))
     ingress = serve.deployment(
         W2VLAIngress,
         name=INGRESS,
@@ -801,6 +814,11 @@ def build_app(
         logging_config={"enable_access_log": rc.access_log},
     ).bind(policy, cfg, rc.failover_retries, rc.grpc_port)
     return ingress
+
+
+def checkpoint_choice(rc: RayServeConfig) -> dict[str, Any]:
+    """The `load_model` keywords that pick the weights of the checkpoint (`step`, `unnorm_key`, `base_vlm`)."""
+    return {"step": rc.step, "unnorm_key": rc.unnorm_key, "base_vlm": rc.base_vlm}
 
 
 def _parse_value(v: str) -> Any:
@@ -946,6 +964,9 @@ def serve_from_cli(args: argparse.Namespace, cfg: ServerConfig) -> int:
         num_cpus=getattr(args, "num_cpus_per_replica", 1.0),
         grpc_port=cfg.grpc_port,
         recreate_sessions=not getattr(args, "no_recreate_on_failover", False),
+        step=getattr(args, "step", None),
+        unnorm_key=getattr(args, "unnorm_key", None),
+        base_vlm=getattr(args, "base_vlm", None),
     )
     if cfg.zenoh or cfg.openpi_port is not None or cfg.starvla_port is not None:
         log.warning("--ray serves HTTP and gRPC only; Zenoh/openpi/StarVLA are off (see docs/deployment.md)")

@@ -218,11 +218,24 @@ def _cmd_serve(a: argparse.Namespace, rest: list[str]) -> int:
 
     from w2vla_server.args import build_parser, config_from_args
     from w2vla_server.engine import Engine
-    from w2vla_server.launch import load_model, start_transports, stop_transports
+    from w2vla_server.launch import (
+        TransportError,
+        dependency_error,
+        load_model_from_args,
+        start_transports,
+        stop_transports,
+    )
 
     sa = build_parser().parse_args(rest)
     logging.basicConfig(level=sa.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    cfg = config_from_args(sa)
+    if sa.ray:
+        print("zenoh_fanout serve: --ray is not supported here (one engine per announced server)", file=sys.stderr)
+        return 2
+    try:
+        cfg = config_from_args(sa)
+    except ValueError as e:
+        print(f"zenoh_fanout serve: {e}", file=sys.stderr)
+        return 2
     prefix = server_prefix(a.fleet, a.name)
     cfg = replace(
         cfg,
@@ -231,9 +244,26 @@ def _cmd_serve(a: argparse.Namespace, rest: list[str]) -> int:
         zenoh_connect=tuple(a.router) + cfg.zenoh_connect,
         zenoh_listen=cfg.zenoh_listen or ("tcp/127.0.0.1:0",),
     )
-    model, source = load_model(sa.ckpt, sa.preset, seed=0 if sa.seed is None else sa.seed)
+    errs = [e for e in map(dependency_error, cfg.enabled_transports()) if e]
+    if errs:
+        print(f"zenoh_fanout serve: {errs[0]}", file=sys.stderr)
+        return 2
+    if not sa.no_malloc_tuning:
+        from w2vla_client.tuning import tune_malloc
+
+        tune_malloc()
+    try:
+        model, source = load_model_from_args(sa, cfg)
+    except (OSError, ValueError) as e:
+        print(f"zenoh_fanout serve: {e}", file=sys.stderr)
+        return 2
     engine = Engine(model, cfg).start(wait=True)
-    handles = start_transports(engine, cfg)
+    try:
+        handles = start_transports(engine, cfg)
+    except TransportError as e:
+        engine.close(timeout=0)
+        print(f"zenoh_fanout serve: {e}", file=sys.stderr)
+        return 2
     ann = announce(engine, a.router, a.name, a.fleet, prefix)
     print(f"{a.name}: {source} under {prefix}/* via {', '.join(a.router)}", flush=True)
     try:
