@@ -185,12 +185,15 @@ def load_checkpoint(
     step: int | None = None,
     unnorm_key: str | None = None,
     base_vlm: str | os.PathLike[str] | None = None,
+    vjepa: str | os.PathLike[str] | None = None,
+    trust_pickle: bool = False,
 ) -> LoadedCheckpoint:
     """Load our checkpoint folder, or an official W2-VLA run directory (config.yaml + checkpoints/steps_<N>_...pt).
 
-    `step`, `unnorm_key` and `base_vlm` apply to official run directories only (w2vla_core.official.load_official:
-    the step file, the dataset key of dataset_statistics.json, the local Qwen3-VL folder); for our folders a
-    `step` or `unnorm_key` is an error.
+    `step`, `unnorm_key`, `base_vlm`, `vjepa` and `trust_pickle` apply to official run directories only
+    (w2vla_core.official.load_official: the step file, the dataset key of dataset_statistics.json, the local
+    Qwen3-VL folder, the V-JEPA 2.1 .pt for a step file without encoder weights, pickled objects allowed); for our
+    folders a `step`, `unnorm_key` or `vjepa` is an error.
     """
     from safetensors import safe_open
     from transformers import Qwen3VLConfig
@@ -203,10 +206,18 @@ def load_checkpoint(
     if is_official_run_dir(root):
         from w2vla_core.official.load import load_official
 
-        return load_official(root, step=step, unnorm_key=unnorm_key, base_vlm=base_vlm, device=device)
-    if step is not None or unnorm_key is not None:
+        return load_official(
+            root,
+            step=step,
+            unnorm_key=unnorm_key,
+            base_vlm=base_vlm,
+            vjepa=vjepa,
+            device=device,
+            trust_pickle=trust_pickle,
+        )
+    if step is not None or unnorm_key is not None or vjepa is not None:
         raise ValueError(
-            f"checkpoint {root}: --step / --unnorm-key apply to official run directories "
+            f"checkpoint {root}: --step / --unnorm-key / --vjepa apply to official run directories "
             "(config.yaml + checkpoints/steps_<N>_pytorch_model.pt); this is not one"
         )
     cfg, extra = read_config(root)

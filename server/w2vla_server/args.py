@@ -62,6 +62,17 @@ def build_parser() -> argparse.ArgumentParser:
         help="official run directory: local Qwen3-VL folder (overrides config.yaml "
         "framework.qwenvl.base_vlm; nothing is downloaded)",
     )
+    m.add_argument(
+        "--vjepa",
+        metavar="FILE",
+        help="official run directory whose step file has no V-JEPA 2.1 weights: the local .pt to take them from "
+        "(default: the torch-hub cache; nothing is downloaded)",
+    )
+    m.add_argument(
+        "--trust-pickle",
+        action="store_true",
+        help="official run directory: allow arbitrary pickled objects in the step file (trusted files only)",
+    )
     m.add_argument("--preset", default="tiny", help="preset used without --ckpt (default: tiny)")
     m.add_argument("--device", default="auto", help="torch device: auto (cuda if available), cpu, cuda, cuda:1")
     m.add_argument("--num-steps", type=int, help="Euler steps of the action head (default: the checkpoint's)")

@@ -237,14 +237,17 @@ def load_model(
     step: int | None = None,
     unnorm_key: str | None = None,
     base_vlm: str | None = None,
+    vjepa: str | None = None,
+    trust_pickle: bool = False,
     device: str | None = None,
     dtype: str | None = None,
     bundled: bool = True,
 ) -> tuple[Any, str]:
     """A LoadedCheckpoint (or a random W2VLA of the preset) and a description of where it came from.
 
-    `ckpt` is our checkpoint folder or an official W2-VLA run directory; `step`, `unnorm_key` and `base_vlm`
-    choose the step file, the dataset statistics and the local Qwen3-VL folder of an official one. `device` and
+    `ckpt` is our checkpoint folder or an official W2-VLA run directory; `step`, `unnorm_key`, `base_vlm`, `vjepa`
+    and `trust_pickle` choose the step file, the dataset statistics, the local Qwen3-VL folder and V-JEPA 2.1 .pt
+    of an official one, and allow a step file with pickled objects (trusted files only). `device` and
     `dtype` ("float32" / "bfloat16" / "float16"; None = as stored) place the model; a random preset is built straight on the
     device (no host copy of a 4.97B model). `bundled=False`: random weights even where a bundled checkpoint of the
     preset exists."""
@@ -254,13 +257,15 @@ def load_model(
 
     torch_dtype = None if dtype is None else getattr(torch, dtype)
     if ckpt:
-        ck = load_checkpoint(ckpt, step=step, unnorm_key=unnorm_key, base_vlm=base_vlm)
+        ck = load_checkpoint(
+            ckpt, step=step, unnorm_key=unnorm_key, base_vlm=base_vlm, vjepa=vjepa, trust_pickle=trust_pickle
+        )
         _place(ck.model, device, torch_dtype)
         if ck.extra.get("source") == "official":
             return ck, f"official run directory {ckpt} (step {ck.extra['step']}, dataset key {ck.extra['dataset']!r})"
         return ck, f"checkpoint {ckpt}"
-    if step is not None or unnorm_key is not None:
-        raise ValueError("--step / --unnorm-key need --ckpt (an official run directory)")
+    if step is not None or unnorm_key is not None or vjepa is not None:
+        raise ValueError("--step / --unnorm-key / --vjepa need --ckpt (an official run directory)")
     found = bundled_checkpoint(preset) if bundled else None
     if found is not None:
         ck = load_checkpoint(found)
@@ -302,8 +307,8 @@ def random_weights_refusal(ckpt: str | None, preset: str, allow_random_init: boo
 
 def load_model_from_args(args: Any, cfg: ServerConfig) -> tuple[Any, str]:
     """`load_model` with every model flag of `w2vla-serve` (`args` from `args.build_parser`, `cfg` from its
-    `config_from_args`): --ckpt, --preset, --seed, --step, --unnorm-key, --base-vlm, --device, --dtype, and the
-    --allow-random-init refusal first. The one loading path of `w2vla-serve` and `zenoh_fanout serve`.
+    `config_from_args`): --ckpt, --preset, --seed, --step, --unnorm-key, --base-vlm, --vjepa, --trust-pickle,
+    --device, --dtype, and the --allow-random-init refusal first. The one loading path of `w2vla-serve` and `zenoh_fanout serve`.
 
     Raises ValueError (the refusal, an unknown preset, a bad checkpoint choice) or OSError (unreadable files)."""
     refusal = random_weights_refusal(args.ckpt, args.preset, args.allow_random_init)
@@ -316,6 +321,8 @@ def load_model_from_args(args: Any, cfg: ServerConfig) -> tuple[Any, str]:
         step=args.step,
         unnorm_key=args.unnorm_key,
         base_vlm=args.base_vlm,
+        vjepa=args.vjepa,
+        trust_pickle=args.trust_pickle,
         device=cfg.device,
         dtype=cfg.dtype,
     )

@@ -555,3 +555,38 @@ def test_step_flag_on_our_checkpoint_is_an_error(single, tmp_path):
     assert convert_main([str(single["root"]), str(ours)]) == 0
     with pytest.raises(ValueError, match="apply to official run directories"):
         load_checkpoint(ours, step=3)
+
+
+class _Opaque:
+    """An object `torch.load(weights_only=True)` refuses to unpickle (a training script's own class)."""
+
+
+def test_serve_loads_a_pickled_step_file_without_vjepa_weights_with_its_flags(single, tmp_path):
+    """w2vla-convert had --vjepa and --trust-pickle; w2vla-serve had neither, although the loader's errors tell the
+    user to pass them. A step file without visual_encoder.encoder.* and with a pickled object now serves with
+    `w2vla-serve --ckpt RUN --vjepa FILE --trust-pickle`, the same model as the complete file."""
+    from w2vla_server.args import build_parser, config_from_args
+    from w2vla_server.launch import load_model_from_args
+
+    ve = "visual_encoder.encoder."
+    state = dict(single["state"])
+    encoder = {k[len(ve) :]: state.pop(k) for k in [k for k in state if k.startswith(ve)]}
+    assert encoder
+    torch.save({"ema_encoder": encoder}, tmp_path / "vjepa.pt")
+    root = _write_run(tmp_path / "run", single["doc"], _stats(TINY.action_head.action_dim), {5: state})
+    step_file = root / "checkpoints" / "steps_5_pytorch_model.pt"
+    obj = torch.load(step_file, weights_only=False)
+    obj["trainer"] = _Opaque()
+    torch.save(obj, step_file)
+
+    argv = ["--ckpt", str(root), "--device", "cpu"]
+    a = build_parser().parse_args(argv)
+    with pytest.raises(OfficialFormatError, match="pass --trust-pickle"):
+        load_model_from_args(a, config_from_args(a))
+    a = build_parser().parse_args(argv + ["--trust-pickle", "--vjepa", str(tmp_path / "vjepa.pt")])
+    ck, source = load_model_from_args(a, config_from_args(a))
+    assert "official run directory" in source and "step 5" in source
+    _same(single["model"], ck.model)
+    a = build_parser().parse_args(["--vjepa", str(tmp_path / "vjepa.pt")])
+    with pytest.raises(ValueError, match="need --ckpt"):
+        load_model_from_args(a, config_from_args(a))

@@ -116,12 +116,14 @@ def test_serve_loads_the_model_with_every_w2vla_serve_model_flag(monkeypatch, ca
     monkeypatch.setattr(launch, "load_model", fake_load_model)
     base = ["serve", "--router", "tcp/127.0.0.1:1", "--name", "gpu0", "--no-grpc", "--no-http"]
     flags = ["--ckpt", "/runs/w2vla", "--step", "30000", "--unnorm-key", "libero_10", "--base-vlm", "/vlm"]
+    flags += ["--vjepa", "/m/vjepa.pt", "--trust-pickle"]
     assert zf.main(base + flags + ["--device", "cpu", "--dtype", "bfloat16", "--seed", "3"]) == 2
     assert "stopped here by the test" in capsys.readouterr().err
     ((args, kwargs),) = calls
     assert args == ("/runs/w2vla", "tiny") and kwargs["seed"] == 3
     assert (kwargs["step"], kwargs["unnorm_key"], kwargs["base_vlm"]) == (30000, "libero_10", "/vlm")
     assert (kwargs["device"], kwargs["dtype"]) == ("cpu", "bfloat16")
+    assert (kwargs["vjepa"], kwargs["trust_pickle"]) == ("/m/vjepa.pt", True)
     calls.clear()
     assert zf.main(base + ["--preset", "w2vla-4b"]) == 2  # no --ckpt: refused before anything is built
     assert "--allow-random-init" in capsys.readouterr().err and calls == []

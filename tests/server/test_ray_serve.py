@@ -200,12 +200,19 @@ def test_every_replica_loads_the_weights_the_flags_choose(monkeypatch):
 
     monkeypatch.setattr(rs, "deploy", fake_deploy)
     argv = ["--ray", "--ckpt", "/runs/w2", "--step", "30000", "--unnorm-key", "libero_10", "--base-vlm", "/vlm"]
+    argv += ["--vjepa", "/m/vjepa.pt", "--trust-pickle"]
     args = build_parser().parse_args(argv)
     with pytest.raises(RuntimeError, match="stopped by the test"):
         rs.serve_from_cli(args, config_from_args(args))
     choice = rs.checkpoint_choice(captured["ray_config"])
-    assert captured["ckpt"] == "/runs/w2" and choice == {"step": 30000, "unnorm_key": "libero_10", "base_vlm": "/vlm"}
-    assert rs.checkpoint_choice(rs.RayServeConfig(step=7)) == {"step": 7, "unnorm_key": None, "base_vlm": None}
+    assert captured["ckpt"] == "/runs/w2" and choice == {
+        "step": 30000,
+        "unnorm_key": "libero_10",
+        "base_vlm": "/vlm",
+        "vjepa": "/m/vjepa.pt",
+        "trust_pickle": True,
+    }
+    assert rs.checkpoint_choice(rs.RayServeConfig(step=7))["step"] == 7
 
     calls = []
 
@@ -218,4 +225,4 @@ def test_every_replica_loads_the_weights_the_flags_choose(monkeypatch):
         rs._load_engine("/runs/w2", "tiny", ServerConfig(device="cpu"), 1.0, choice)
     ((a, kw),) = calls
     assert a == ("/runs/w2", "tiny") and kw["step"] == 30000 and kw["unnorm_key"] == "libero_10"
-    assert kw["base_vlm"] == "/vlm" and kw["device"] == "cpu"
+    assert kw["base_vlm"] == "/vlm" and kw["device"] == "cpu" and kw["vjepa"] == "/m/vjepa.pt" and kw["trust_pickle"]

@@ -132,6 +132,9 @@ class RayServeConfig:
     step: int | None = None
     unnorm_key: str | None = None
     base_vlm: str | None = None
+    # w2vla-serve's --vjepa and --trust-pickle (a step file without V-JEPA weights; pickled objects allowed).
+    vjepa: str | None = None
+    trust_pickle: bool = False
     # Ray Serve's per-request access log lines (one INFO line per call and hop; off: they cost time per request).
     access_log: bool = False
 
@@ -817,8 +820,15 @@ def build_app(
 
 
 def checkpoint_choice(rc: RayServeConfig) -> dict[str, Any]:
-    """The `load_model` keywords that pick the weights of the checkpoint (`step`, `unnorm_key`, `base_vlm`)."""
-    return {"step": rc.step, "unnorm_key": rc.unnorm_key, "base_vlm": rc.base_vlm}
+    """The `load_model` keywords that pick the weights of the checkpoint (`step`, `unnorm_key`, `base_vlm`, `vjepa`,
+    `trust_pickle`)."""
+    return {
+        "step": rc.step,
+        "unnorm_key": rc.unnorm_key,
+        "base_vlm": rc.base_vlm,
+        "vjepa": rc.vjepa,
+        "trust_pickle": rc.trust_pickle,
+    }
 
 
 def _parse_value(v: str) -> Any:
@@ -967,6 +977,8 @@ def serve_from_cli(args: argparse.Namespace, cfg: ServerConfig) -> int:
         step=getattr(args, "step", None),
         unnorm_key=getattr(args, "unnorm_key", None),
         base_vlm=getattr(args, "base_vlm", None),
+        vjepa=getattr(args, "vjepa", None),
+        trust_pickle=bool(getattr(args, "trust_pickle", False)),
     )
     if cfg.zenoh or cfg.openpi_port is not None or cfg.starvla_port is not None:
         log.warning("--ray serves HTTP and gRPC only; Zenoh/openpi/StarVLA are off (see docs/deployment.md)")
