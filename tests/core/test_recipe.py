@@ -178,3 +178,16 @@ def test_the_augmented_dataset_shifts_views_and_wrist_clips_together(textured):
     assert changed >= 2  # a zero shift (1 in 49 per view) cannot explain unchanged samples
     with pytest.raises(ValueError, match="augment_shift_px: expected an int >= 0"):
         ShiftAugmentedDataset(root, cfg, camera_map=cams, shift_px=-1)
+
+
+@pytest.mark.parametrize(
+    "flags", [["--set", "action_head.action_horizon=8"], ["--config", "train.json"], ["--ckpt", "runs/x"]]
+)
+def test_flags_a_recipe_would_drop_are_refused_by_name(flags, tmp_path, capsys):
+    """--recipe left --set and --config out of its overrides (they are CLI-only keys) without a word, so a stage ran
+    with another model than the command line asked for. They are refused, naming the flag, before anything runs."""
+    argv = ["--recipe", "metaworld-pick-place", "--dataset", str(tmp_path / "missing"), "--out", str(tmp_path / "o")]
+    assert main(argv + flags) == 2
+    err = capsys.readouterr().err
+    assert f"--recipe: {flags[0]} do not apply to a recipe" in err
+    assert not (tmp_path / "o").exists()
