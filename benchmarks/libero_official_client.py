@@ -2,7 +2,7 @@
 
     # against a running server (the client reads RUN/config.yaml and RUN/dataset_statistics.json, as the official one)
     w2vla-serve --ckpt CKPT --starvla-port 10093 --no-http &
-    python -m w2vla_server.transports.starvla_ws export CKPT RUN      # writes RUN/checkpoints/w2vla.pt + the two files
+    python -m w2vla_server.transports.starvla_ws export --ckpt CKPT --out RUN  # writes RUN/checkpoints/w2vla.pt + the two files
     MUJOCO_GL=egl python benchmarks/libero_official_client.py --port 10093 --pt RUN/checkpoints/w2vla.pt --chunks 4
     # self-contained: a randomly initialised tiny LIBERO-shaped checkpoint (7-D actions, 8-D state), served in process
     MUJOCO_GL=egl python benchmarks/libero_official_client.py --self-serve --chunks 3
