@@ -10,11 +10,10 @@ import threading
 
 from w2vla_server.args import build_parser, config_from_args
 from w2vla_server.launch import (
-    TransportError,
     dependency_error,
     load_model_from_args,
     random_weights_refusal,
-    start_transports,
+    start_transports_or_report,
     stop_transports,
 )
 
@@ -40,24 +39,32 @@ def main(argv: list[str] | None = None) -> int:
         if err:
             print(f"w2vla-serve: {err}", file=sys.stderr)
             return 2
-    try:
-        refusal = random_weights_refusal(args.ckpt, args.preset, args.allow_random_init)
-    except ValueError as e:  # an unknown preset
-        refusal = str(e)
-    if refusal:
-        print(f"w2vla-serve: {refusal}", file=sys.stderr)
-        return 2
     if not args.no_malloc_tuning:
         from w2vla_client.tuning import tune_malloc
 
         log.debug("malloc tuning: %s", tune_malloc())
-    if args.ray:
+    if args.ray:  # the replicas load the model: refuse random weights here (the other path: load_model_from_args)
+        try:
+            refusal = random_weights_refusal(args.ckpt, args.preset, args.allow_random_init)
+        except ValueError as e:  # an unknown preset
+            refusal = str(e)
+        if refusal:
+            print(f"w2vla-serve: {refusal}", file=sys.stderr)
+            return 2
         try:
             from w2vla_server.scale.ray_serve import serve_from_cli
         except ImportError as e:
             print(f"w2vla-serve --ray: {e}", file=sys.stderr)
             return 2
         return serve_from_cli(args, cfg)
+    from w2vla_server.engine import Engine, describe
+
+    try:  # the random-weights refusal comes first, before any weights are read
+        model, source = load_model_from_args(args, cfg)
+        engine = Engine(model, cfg)
+    except (OSError, ValueError) as e:
+        print(f"w2vla-serve: {e}", file=sys.stderr)
+        return 2
     stop = threading.Event()
 
     def on_signal(signum: int, _frame: object) -> None:
@@ -67,22 +74,10 @@ def main(argv: list[str] | None = None) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
-
-    from w2vla_server.engine import Engine, describe
-
-    try:
-        model, source = load_model_from_args(args, cfg)
-        engine = Engine(model, cfg)
-    except (OSError, ValueError) as e:
-        print(f"w2vla-serve: {e}", file=sys.stderr)
-        return 2
     log.info("serving %s from %s on %s", describe(engine), source, cfg.device)
     engine.start(wait=False)
-    try:
-        handles = start_transports(engine, cfg)
-    except TransportError as e:
-        engine.close(timeout=0)
-        print(f"w2vla-serve: {e}", file=sys.stderr)
+    handles = start_transports_or_report(engine, cfg, "w2vla-serve")
+    if handles is None:
         return 2
     while not stop.is_set() and engine.state == "warming":
         engine.wait_ready(0.2)

@@ -305,6 +305,19 @@ def random_weights_refusal(ckpt: str | None, preset: str, allow_random_init: boo
     )
 
 
+# The `load_model` keywords that choose which weights of --ckpt load (of an official run directory: the step file,
+# the dataset_statistics.json entry, the local Qwen3-VL folder, the V-JEPA 2.1 .pt; pickled objects allowed).
+# `w2vla-serve`'s flags of the same names, and fields of `scale.ray_serve.RayServeConfig`.
+CHECKPOINT_CHOICE = ("step", "unnorm_key", "base_vlm", "vjepa", "trust_pickle")
+
+
+def checkpoint_choice(source: Any) -> dict[str, Any]:
+    """The `CHECKPOINT_CHOICE` keywords read from `source`: parsed `w2vla-serve` args or a `RayServeConfig`."""
+    choice = {name: getattr(source, name, None) for name in CHECKPOINT_CHOICE}
+    choice["trust_pickle"] = bool(choice["trust_pickle"])
+    return choice
+
+
 def load_model_from_args(args: Any, cfg: ServerConfig) -> tuple[Any, str]:
     """`load_model` with every model flag of `w2vla-serve` (`args` from `args.build_parser`, `cfg` from its
     `config_from_args`): --ckpt, --preset, --seed, --step, --unnorm-key, --base-vlm, --vjepa, --trust-pickle,
@@ -314,18 +327,21 @@ def load_model_from_args(args: Any, cfg: ServerConfig) -> tuple[Any, str]:
     refusal = random_weights_refusal(args.ckpt, args.preset, args.allow_random_init)
     if refusal:
         raise ValueError(refusal)
-    return load_model(
-        args.ckpt,
-        args.preset,
-        seed=0 if args.seed is None else args.seed,
-        step=args.step,
-        unnorm_key=args.unnorm_key,
-        base_vlm=args.base_vlm,
-        vjepa=args.vjepa,
-        trust_pickle=args.trust_pickle,
-        device=cfg.device,
-        dtype=cfg.dtype,
-    )
+    seed = 0 if args.seed is None else args.seed
+    return load_model(args.ckpt, args.preset, seed=seed, device=cfg.device, dtype=cfg.dtype, **checkpoint_choice(args))
+
+
+def start_transports_or_report(engine: EngineAPI, cfg: ServerConfig, prog: str) -> dict[str, Any] | None:
+    """`start_transports`, or (on a TransportError) close the engine, print `prog: <error>` to stderr and return
+    None: the caller exits with status 2."""
+    import sys
+
+    try:
+        return start_transports(engine, cfg)
+    except TransportError as e:
+        engine.close(timeout=0)
+        print(f"{prog}: {e}", file=sys.stderr)
+        return None
 
 
 def _place(model: Any, device: str | None, dtype: Any) -> None:

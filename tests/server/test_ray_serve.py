@@ -204,7 +204,7 @@ def test_every_replica_loads_the_weights_the_flags_choose(monkeypatch):
     args = build_parser().parse_args(argv)
     with pytest.raises(RuntimeError, match="stopped by the test"):
         rs.serve_from_cli(args, config_from_args(args))
-    choice = rs.checkpoint_choice(captured["ray_config"])
+    choice = launch.checkpoint_choice(captured["ray_config"])
     assert captured["ckpt"] == "/runs/w2" and choice == {
         "step": 30000,
         "unnorm_key": "libero_10",
@@ -212,7 +212,7 @@ def test_every_replica_loads_the_weights_the_flags_choose(monkeypatch):
         "vjepa": "/m/vjepa.pt",
         "trust_pickle": True,
     }
-    assert rs.checkpoint_choice(rs.RayServeConfig(step=7))["step"] == 7
+    assert launch.checkpoint_choice(rs.RayServeConfig(step=7))["step"] == 7
 
     calls = []
 

@@ -73,6 +73,7 @@ import numpy as np
 from w2vla_client import errors
 from w2vla_client.types import ActionChunk, Metadata, Observation, Session
 from w2vla_server.config import ServerConfig
+from w2vla_server.launch import checkpoint_choice
 
 try:
     import ray
@@ -127,8 +128,8 @@ class RayServeConfig:
     recreate_sessions: bool = True
     # Seconds a replica may take to load the model and warm up.
     warmup_timeout_s: float = 600.0
-    # Which weights of `ckpt` every replica loads, as w2vla-serve's --step, --unnorm-key and --base-vlm (an official
-    # W2-VLA run directory: the checkpoint step, the dataset_statistics.json entry, the local Qwen3-VL folder).
+    # Which weights of `ckpt` every replica loads (`launch.CHECKPOINT_CHOICE`), as w2vla-serve's --step, --unnorm-key
+    # and --base-vlm (an official W2-VLA run directory: the step, the dataset_statistics.json entry, the Qwen3-VL folder).
     step: int | None = None
     unnorm_key: str | None = None
     base_vlm: str | None = None
@@ -302,7 +303,7 @@ class SessionAffinityRouter(MultiplexMixin, ConsistentHashRouter):
 def _load_engine(
     ckpt: str | None, preset: str, cfg: ServerConfig, timeout_s: float, choice: Mapping[str, Any] | None = None
 ) -> Any:
-    """Load the model (`choice`: `step`, `unnorm_key`, `base_vlm` of `RayServeConfig`) and start a ready engine."""
+    """Load the model (`choice`: `launch.checkpoint_choice` of the `RayServeConfig`) and start a ready engine."""
     from w2vla_server.engine import Engine, describe
     from w2vla_server.launch import load_model
 
@@ -819,18 +820,6 @@ def build_app(
     return ingress
 
 
-def checkpoint_choice(rc: RayServeConfig) -> dict[str, Any]:
-    """The `load_model` keywords that pick the weights of the checkpoint (`step`, `unnorm_key`, `base_vlm`, `vjepa`,
-    `trust_pickle`)."""
-    return {
-        "step": rc.step,
-        "unnorm_key": rc.unnorm_key,
-        "base_vlm": rc.base_vlm,
-        "vjepa": rc.vjepa,
-        "trust_pickle": rc.trust_pickle,
-    }
-
-
 def _parse_value(v: str) -> Any:
     low = v.strip().lower()
     if low in ("none", "null", ""):
@@ -974,11 +963,7 @@ def serve_from_cli(args: argparse.Namespace, cfg: ServerConfig) -> int:
         num_cpus=getattr(args, "num_cpus_per_replica", 1.0),
         grpc_port=cfg.grpc_port,
         recreate_sessions=not getattr(args, "no_recreate_on_failover", False),
-        step=getattr(args, "step", None),
-        unnorm_key=getattr(args, "unnorm_key", None),
-        base_vlm=getattr(args, "base_vlm", None),
-        vjepa=getattr(args, "vjepa", None),
-        trust_pickle=bool(getattr(args, "trust_pickle", False)),
+        **checkpoint_choice(args),
     )
     if cfg.zenoh or cfg.openpi_port is not None or cfg.starvla_port is not None:
         log.warning("--ray serves HTTP and gRPC only; Zenoh/openpi/StarVLA are off (see docs/deployment.md)")

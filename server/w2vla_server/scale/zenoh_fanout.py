@@ -219,10 +219,9 @@ def _cmd_serve(a: argparse.Namespace, rest: list[str]) -> int:
     from w2vla_server.args import build_parser, config_from_args
     from w2vla_server.engine import Engine
     from w2vla_server.launch import (
-        TransportError,
         dependency_error,
         load_model_from_args,
-        start_transports,
+        start_transports_or_report,
         stop_transports,
     )
 
@@ -258,11 +257,8 @@ def _cmd_serve(a: argparse.Namespace, rest: list[str]) -> int:
         print(f"zenoh_fanout serve: {e}", file=sys.stderr)
         return 2
     engine = Engine(model, cfg).start(wait=True)
-    try:
-        handles = start_transports(engine, cfg)
-    except TransportError as e:
-        engine.close(timeout=0)
-        print(f"zenoh_fanout serve: {e}", file=sys.stderr)
+    handles = start_transports_or_report(engine, cfg, "zenoh_fanout serve")
+    if handles is None:
         return 2
     ann = announce(engine, a.router, a.name, a.fleet, prefix)
     print(f"{a.name}: {source} under {prefix}/* via {', '.join(a.router)}", flush=True)
