@@ -57,6 +57,21 @@ def _parser() -> argparse.ArgumentParser:
         "--tail", type=int, default=DEFAULT_TAIL, help=f"steps kept after the first success (default {DEFAULT_TAIL})"
     )
     r.add_argument("--max-attempts", type=int, default=None, help="layouts to try at most (default 2 * episodes + 10)")
+    r.add_argument(
+        "--exec-delay-max",
+        type=int,
+        default=0,
+        metavar="D",
+        help="execute the expert's action of d ~ U{0..D} ticks earlier (per episode) while recording its action for "
+        "the state: demonstrations of recovering from late execution (default 0)",
+    )
+    r.add_argument(
+        "--exec-noise",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="Gaussian noise of std S on the executed delta actions (the recorded action stays clean; default 0)",
+    )
     r.add_argument("--overwrite", action="store_true", help="delete a non-empty --out first")
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -116,10 +131,11 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.command == "record":
         from w2vla_sim.envs import DEFAULT_ENV
-        from w2vla_sim.record import record
+        from w2vla_sim.record import Perturbation, record
 
         try:
             envs = args.env or [DEFAULT_ENV]
+            perturbation = Perturbation(args.exec_delay_max, args.exec_noise)
             summary = record(
                 envs[0] if len(envs) == 1 else envs,
                 args.episodes,
@@ -131,6 +147,7 @@ def main(argv: list[str] | None = None) -> int:
                 max_attempts=args.max_attempts,
                 overwrite=args.overwrite,
                 progress=not args.no_progress,
+                perturbation=perturbation,
             )
         except (ValueError, FileExistsError, RuntimeError) as e:
             print(f"w2vla-sim record: error: {e}", file=sys.stderr)

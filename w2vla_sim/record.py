@@ -16,6 +16,15 @@ The dataset is written through ``w2vla_core.data.lerobot_writer.LeRobotWriter`` 
 one task string per episode (the env's language instruction). The layout seeds used go to
 ``DIR/meta/w2vla_layouts.json`` so evaluation can exclude them.
 
+**Perturbed execution** (``Perturbation``; ``--exec-delay-max D``, ``--exec-noise S``): the expert's demonstrations
+never leave its own states, so a policy trained on them has never seen a recovery, and a chunk played late (a
+round trip of 80 ms is 6.4 ticks at 80 Hz) pushes it where it gets stuck. With a perturbation the env executes
+the expert's action of ``d`` ticks earlier (``d`` drawn per episode from 0..D, what a policy round trip of ``d``
+ticks does) plus Gaussian noise of std ``S`` on the delta dimensions, while the recorded ``action`` stays the
+expert's action for the recorded state: the data then holds the expert's corrections from perturbed states
+(DART, Laskey et al. 2017, injects noise the same way). Draws come from the layout seed, so a dataset is the same
+for any worker count.
+
 ``workers > 1`` runs episodes in separate processes (spawned, one env each); results are consumed in seed
 order, so the dataset is the same for any worker count. Image size: 128 by default (the tiny preset resizes to
 64 for the VLM and 32 for V-JEPA by exact factors; the 4B preset wants 224, so record at 224 for it).
@@ -44,6 +53,32 @@ log = logging.getLogger(__name__)
 DEFAULT_SIZE = 128
 DEFAULT_TAIL = 5
 WriterFactory = Callable[..., Any]
+# Names of the delta (per-step displacement) action dimensions: the ones --exec-noise perturbs.
+DELTA_NAMES = frozenset({"dx", "dy", "dz", "droll", "dpitch", "dyaw", "drx", "dry", "drz"})
+
+
+@dataclass(frozen=True)
+class Perturbation:
+    """How the executed action differs from the recorded (expert) one; see the module docstring."""
+
+    delay_max: int = 0  # ticks: each episode executes the expert's action of d ~ U{0..delay_max} ticks earlier
+    noise_std: float = 0.0  # Gaussian noise on the delta dimensions of the executed action (actions are in [-1, 1])
+
+    def __post_init__(self) -> None:
+        if self.delay_max < 0:
+            raise ValueError(f"exec_delay_max: expected >= 0 ticks, got {self.delay_max}")
+        if not self.noise_std >= 0:
+            raise ValueError(f"exec_noise: expected >= 0, got {self.noise_std}")
+
+    @property
+    def active(self) -> bool:
+        return self.delay_max > 0 or self.noise_std > 0
+
+    def rng(self, seed: int) -> np.random.Generator:
+        return np.random.default_rng([int(seed), 0x57A2])
+
+
+NO_PERTURBATION = Perturbation()
 
 
 @dataclass
@@ -57,12 +92,21 @@ class EpisodeResult:
     seconds: float
     frames: dict[str, np.ndarray] | None = field(default=None, repr=False)
     refused: bool = False  # the env refused the layout (LayoutRefused): no rollout, not an expert failure
+    delay: int = 0  # the execution delay of this episode, ticks (Perturbation)
 
 
 def run_expert_episode(
-    env: SimEnv, expert: Expert, seed: int, tail: int = DEFAULT_TAIL, keep_frames: bool = True
+    env: SimEnv,
+    expert: Expert,
+    seed: int,
+    tail: int = DEFAULT_TAIL,
+    keep_frames: bool = True,
+    perturbation: Perturbation = NO_PERTURBATION,
 ) -> EpisodeResult:
-    """Roll the expert out on layout ``seed``; stop ``tail`` steps after the first success or at the limit."""
+    """Roll the expert out on layout ``seed``; stop ``tail`` steps after the first success or at the limit.
+
+    The recorded ``action`` is always the expert's for the recorded state; with ``perturbation`` the env executes
+    a delayed, noisy one (module docstring)."""
     t0 = time.perf_counter()
     spec = env.spec
     try:
@@ -74,7 +118,11 @@ def run_expert_episode(
     images: dict[str, list[np.ndarray]] = {v: [] for v in spec.views}
     states: list[np.ndarray] = []
     actions: list[np.ndarray] = []
+    labels: list[np.ndarray] = []  # every expert action so far (the delayed execution reads them)
     success_step: int | None = None
+    rng = perturbation.rng(seed)
+    delay = int(rng.integers(0, perturbation.delay_max + 1)) if perturbation.delay_max else 0
+    noisy = [i for i, n in enumerate(spec.action_names) if n.lower() in DELTA_NAMES]
     for t in range(spec.max_episode_steps):
         action = np.asarray(expert.act(), dtype=np.float32)
         if keep_frames:
@@ -82,7 +130,14 @@ def run_expert_episode(
                 images[v].append(obs["images"][v])
             states.append(np.asarray(obs["state"], dtype=np.float32))
             actions.append(action)
-        obs, _, _, truncated, info = env.step(action)
+        executed = action
+        if perturbation.active:
+            labels.append(action)
+            executed = labels[max(0, t - delay)].copy()
+            if perturbation.noise_std > 0 and noisy:
+                executed[noisy] += rng.normal(0.0, perturbation.noise_std, len(noisy)).astype(np.float32)
+            executed = np.clip(executed, -1.0, 1.0).astype(np.float32)
+        obs, _, _, truncated, info = env.step(executed)
         if info["success"] and success_step is None:
             success_step = t + 1
         if success_step is not None and t + 1 - success_step >= tail:
@@ -102,6 +157,7 @@ def run_expert_episode(
         success_step=success_step,
         seconds=time.perf_counter() - t0,
         frames=frames,
+        delay=delay,
     )
 
 
@@ -168,17 +224,18 @@ def default_writer_factory() -> WriterFactory:
 _WORKER: dict[str, Any] = {}
 
 
-def _worker_init(env_name: str, env_kwargs: dict[str, Any]) -> None:
+def _worker_init(env_name: str, env_kwargs: dict[str, Any], perturbation: Perturbation = NO_PERTURBATION) -> None:
     from w2vla_sim.envs import make_env
 
     logging.basicConfig(level=logging.WARNING)
     env = make_env(env_name, **env_kwargs)
     _WORKER["env"] = env
     _WORKER["expert"] = env.make_expert()
+    _WORKER["perturbation"] = perturbation
 
 
 def _worker_run(seed: int, tail: int) -> EpisodeResult:
-    return run_expert_episode(_WORKER["env"], _WORKER["expert"], seed, tail=tail)
+    return run_expert_episode(_WORKER["env"], _WORKER["expert"], seed, tail=tail, perturbation=_WORKER["perturbation"])
 
 
 def _check_out(out: Path, overwrite: bool) -> None:
@@ -222,6 +279,7 @@ def _record_env(
     tail: int,
     workers: int,
     progress: bool,
+    perturbation: Perturbation = NO_PERTURBATION,
 ) -> _EnvRun:
     """Run ``env``'s expert on ``seeds`` in order until ``episodes`` successes, adding them to ``writer``.
 
@@ -259,12 +317,12 @@ def _record_env(
             for s in seeds:
                 if len(run.kept) >= episodes:
                     break
-                consume(run_expert_episode(env, expert, s, tail=tail))
+                consume(run_expert_episode(env, expert, s, tail=tail, perturbation=perturbation))
         else:
             env.close()
             ctx = mp.get_context("spawn")
             with ProcessPoolExecutor(
-                max_workers=workers, mp_context=ctx, initializer=_worker_init, initargs=(env_name, kwargs)
+                max_workers=workers, mp_context=ctx, initializer=_worker_init, initargs=(env_name, kwargs, perturbation)
             ) as pool:
                 pending: dict[int, Future[EpisodeResult]] = {}
                 nxt = 0  # index into seeds of the next result to consume, in order
@@ -301,6 +359,7 @@ def record(
     progress: bool = True,
     writer_factory: WriterFactory | None = None,
     env_kwargs: dict[str, Any] | None = None,
+    perturbation: Perturbation = NO_PERTURBATION,
 ) -> dict[str, Any]:
     """Record ``episodes`` successful expert episodes of ``env_name`` into ``out``; returns the summary dict.
 
@@ -359,7 +418,18 @@ def record(
                     f"size, state, action, fps and robot type)"
                 )
             runs.append(
-                _record_env(env, name, kwargs, writer, episodes, seeds, tail=tail, workers=workers, progress=progress)
+                _record_env(
+                    env,
+                    name,
+                    kwargs,
+                    writer,
+                    episodes,
+                    seeds,
+                    tail=tail,
+                    workers=workers,
+                    progress=progress,
+                    perturbation=perturbation,
+                )
             )
         finally:
             if workers == 1:
@@ -386,6 +456,12 @@ def record(
         "success_step": [r.success_step for r in kept],
         "refused_seeds": refused,
     }
+    if perturbation.active:  # what the env executed differs from the recorded actions: say how
+        extra["perturbation"] = {
+            "exec_delay_max": perturbation.delay_max,
+            "exec_noise": perturbation.noise_std,
+            "delay": [r.delay for r in kept],
+        }
     if not one:  # seeds[i] is episode i's layout in the env episode_env[i]
         extra["episode_env"] = [run.spec.name for run in runs for _ in run.kept]
     write_layouts(out, spec.name if one else ",".join(run.spec.name for run in runs), [r.seed for r in kept],

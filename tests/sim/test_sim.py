@@ -282,3 +282,37 @@ def test_record_through_real_lerobot_writer(tmp_path):
     assert info["fps"] == 80 and info["robot_type"] == "sawyer"
     assert info["features"]["observation.images.wrist"]["shape"] == [32, 32, 3]
     assert summary["frames"] == info["total_frames"] and (out / "meta" / "w2vla_layouts.json").exists()
+
+
+def test_perturbed_execution_records_the_experts_action_for_the_state_it_reached():
+    """--exec-delay-max / --exec-noise: the env executes the expert's action of d ticks earlier plus noise on dx, dy,
+    dz, and the dataset keeps the expert's own action for each recorded state. Replaying the executed actions
+    (rebuilt from the labels, d and the layout's noise draws) from the same reset reproduces every recorded state;
+    the unperturbed expert reaches other states on the same layout."""
+    from w2vla_sim.record import Perturbation
+
+    pert = Perturbation(delay_max=4, noise_std=0.1)
+    e = MetaWorldEnv("pick-place-v3", size=16)
+    try:
+        expert = e.make_expert()
+        for seed in range(TRAIN_SEED_BASE, TRAIN_SEED_BASE + 12):
+            res = run_expert_episode(e, expert, seed, tail=0, perturbation=pert)
+            if res.success and res.delay > 0:
+                break
+        assert res.success and res.delay > 0, "no layout with a delay the expert still solves"
+        labels, states = res.frames["action"], res.frames["observation.state"]
+        rng = pert.rng(seed)
+        assert int(rng.integers(0, pert.delay_max + 1)) == res.delay
+        obs = e.reset(seed)
+        for t in range(len(labels)):
+            np.testing.assert_allclose(obs["state"], states[t], atol=1e-5, err_msg=f"step {t}")
+            executed = labels[max(0, t - res.delay)].copy()
+            executed[:3] += rng.normal(0.0, pert.noise_std, 3).astype(np.float32)
+            obs, *_ = e.step(np.clip(executed, -1.0, 1.0).astype(np.float32))
+        plain = run_expert_episode(e, expert, seed, tail=0)
+    finally:
+        e.close()
+    n = min(len(states), len(plain.frames["observation.state"]))
+    assert not np.allclose(plain.frames["observation.state"][:n], states[:n], atol=1e-3)
+    with pytest.raises(ValueError, match="exec_delay_max"):
+        Perturbation(delay_max=-1)
