@@ -1,5 +1,5 @@
 """The robot client on the oldest Python it declares (3.9): a fresh 3.9 venv installs `client/` from the package
-index (what a robot computer does: numpy, grpcio, protobuf, msgpack at whatever versions resolve for 3.9), and a
+index (what a robot computer does: numpy, grpcio, protobuf at whatever versions resolve for 3.9), and a
 script in it talks to a real tiny server on 127.0.0.1 over gRPC and HTTP, and checks that importing the SDK
 loaded no torch. Skipped when no Python 3.9 interpreter is on the machine (pyenv's 3.9 is looked up too)."""
 

@@ -283,3 +283,23 @@ def test_wrist_weight_and_future_clip_stride_2_follow_the_robotwin_loader(root, 
         s = ds[ep.start + j]
         assert s["wrist_weight"] == pytest.approx(w), j
         assert _frame_ids(s["wrist_future"]["wrist"], 2) == fut.tolist(), j
+
+
+def test_an_empty_cot_train_text_falls_back_in_the_official_robotwin_order(tmp_path):
+    """The official RoboTwin loader (`_cot_target`) tries cot_train_text, then cot_text, then the decomposed
+    "Subtask / Reasoning / Wrist" fields; w2vla skipped cot_text, so a frame with only cot_text trained on the
+    decomposed text (or on nothing)."""
+    from w2vla_core.data.cot_labels import read_episode_labels
+
+    path = tmp_path / "episode_000000.npz"
+    np.savez(
+        path,
+        num_frames=np.int64(4),
+        cot_train_text=np.array(["train 0", "", "", ""], dtype=object),
+        cot_text=np.array(["text 0", "text 1", "", ""], dtype=object),
+        cot_subtask=np.array(["s0", "s1", "s2", ""], dtype=object),
+        cot_reasoning=np.array(["r0", "r1", "r2", ""], dtype=object),
+        cot_wrist_focus=np.array(["w0", "w1", "w2", ""], dtype=object),
+    )
+    got = read_episode_labels(path, 0, 4)
+    assert got == ["train 0", "text 1", "Subtask: s2. Reasoning: r2. Wrist: w2.", None]

@@ -12,7 +12,7 @@ print(read_episode_labels('W2-VLA-CoT/libero/libero_10_no_noops_1.0.0_lerobot/ep
 Differences from the official loader, on purpose: a missing episode file, a ``num_frames`` or a
 ``cot_train_text`` length that differs from the LeRobot episode length raise an error naming the episode (the
 official LIBERO loader silently trains such frames on a placeholder text, the RoboTwin one on an empty one); an
-empty ``cot_train_text`` entry falls back, like the RoboTwin loader, to
+empty ``cot_train_text`` entry falls back, in the RoboTwin loader's order, to ``cot_text`` of that frame, then to
 ``"Subtask: {cot_subtask}. Reasoning: {cot_reasoning}. Wrist: {cot_wrist_focus}."`` when those fields are present,
 and otherwise the frame has no CoT target.
 """
@@ -31,6 +31,9 @@ __all__ = ["TEXT_KEY", "episode_label_path", "load_cot_labels", "read_episode_la
 # The per-frame training text of the official release.
 TEXT_KEY = "cot_train_text"
 LENGTH_KEY = "num_frames"
+# The fallbacks for an empty `cot_train_text` entry, in the official RoboTwin loader's order
+# (`subtask_m2w_robotwin_datasets.py`, `_cot_target`): `cot_text`, then the decomposed fields.
+ALT_TEXT_KEY = "cot_text"
 _PARTS = ("cot_subtask", "cot_reasoning", "cot_wrist_focus")
 
 
@@ -107,9 +110,12 @@ def read_episode_labels(
     if texts.shape[0] != n:
         raise ValueError(f"{where}: {TEXT_KEY} has {texts.shape[0]} entries, {LENGTH_KEY} = {n}")
     parts = [np.asarray(data[k]).reshape(-1) if k in data else None for k in _PARTS]
+    alt = np.asarray(data[ALT_TEXT_KEY]).reshape(-1) if ALT_TEXT_KEY in data else None
     out: list[str | None] = []
     for j in range(n):
         s = _text(texts[j]).strip()
+        if not s and alt is not None and alt.size:  # the official RoboTwin order: cot_text, then the parts
+            s = _text(alt[min(j, alt.shape[0] - 1)]).strip()
         if not s and any(a is not None for a in parts):
             sub, rea, wri = (
                 _text(a[min(j, a.shape[0] - 1)]).strip() if a is not None and a.size else "" for a in parts

@@ -10,7 +10,8 @@
     accelerate launch --num_processes 8 -m w2vla_core.train.cli --preset w2vla-4b --dataset D --out O --steps 80000
     torchrun --nproc_per_node 8 -m w2vla_core.train.cli --config train.json
     w2vla-train --eval-wrist --ckpt runs/tiny --dataset /tmp/mw30 --eval-episodes 27-29
-    w2vla-train --preset w2vla-4b --dataset W2-VLA-Training-Data/libero/libero_10_no_noops_1.0.0_lerobot \\
+    w2vla-train --preset w2vla-4b --vlm-path QWEN3_VL_DIR --wrist-checkpoint VJEPA_PT \\
+        --dataset W2-VLA-Training-Data/libero/libero_10_no_noops_1.0.0_lerobot \\
         --cot-labels W2-VLA-CoT/libero --out runs/libero10      # official CoT labels beside the LeRobot data
 
 ``--config FILE`` is JSON (no YAML): the fields of :class:`~w2vla_core.train.trainer.TrainConfig`, with nested
