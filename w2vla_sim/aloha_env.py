@@ -141,6 +141,8 @@ def _control_env(xml: str, task: Any) -> Any:
 class AlohaEnv(SimEnv):
     """gym-aloha TransferCube or Insertion, joint-position control, ``main`` + two wrist views."""
 
+    expert_closed_loop = False  # AlohaScriptedExpert replays the joint trajectory it planned at reset
+
     def __init__(
         self,
         task: str = "transfer-cube",

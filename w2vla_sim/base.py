@@ -16,6 +16,7 @@ until the step limit (recording keeps a few frames past the first success).
 from __future__ import annotations
 
 import abc
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -76,10 +77,23 @@ class EnvSpec:
         return feats
 
 
+# Delta action dimensions (a displacement per step): rates for the controller, perturbed by `w2vla-sim record`.
+RATE_NAMES = frozenset({"dx", "dy", "dz", "droll", "dpitch", "dyaw", "drx", "dry", "drz"})
+TRANSLATION_NAMES = frozenset({"dx", "dy", "dz"})
+
+
+def rate_dims(action_names: Sequence[str]) -> list[int]:
+    """Indices of the delta dimensions (``dx``, ``dy``, ``dz``, ``droll``, ... or ``delta_*``)."""
+    return [i for i, n in enumerate(action_names) if n.lower() in RATE_NAMES or n.lower().startswith("delta_")]
+
+
 class SimEnv(abc.ABC):
     """A simulator adapter (see the module docstring for the observation and step contract)."""
 
     spec: EnvSpec
+    # Whether `make_expert()` acts on the env's current state (False: it replays a plan made at reset, so it
+    # cannot label a recovery from a perturbed state; `w2vla-sim record --exec-*` refuses such an env).
+    expert_closed_loop: bool = True
 
     @abc.abstractmethod
     def reset(self, seed: int) -> Observation:

@@ -62,15 +62,16 @@ def _parser() -> argparse.ArgumentParser:
         type=int,
         default=0,
         metavar="D",
-        help="execute the expert's action of d ~ U{0..D} ticks earlier (per episode) while recording its action for "
-        "the state: demonstrations of recovering from late execution (default 0)",
+        help="execute the expert's action of d ~ U{0..D} env ticks earlier (per episode; rates held at 0 for the first "
+        "d ticks) while recording its action for the state: demonstrations of recovering from late execution "
+        "(default 0; not for gym-aloha, whose expert replays a plan)",
     )
     r.add_argument(
         "--exec-noise",
         type=float,
         default=0.0,
         metavar="S",
-        help="Gaussian noise of std S on the executed delta actions (the recorded action stays clean; default 0)",
+        help="Gaussian noise of std S on the executed dx, dy, dz (the recorded action stays clean; default 0)",
     )
     r.add_argument("--overwrite", action="store_true", help="delete a non-empty --out first")
     r.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -79,6 +79,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import numpy as np
 
 from w2vla_client.types import RTC_MODES as WIRE_RTC_MODES
+from w2vla_sim.base import rate_dims
 
 log = logging.getLogger("w2vla_sim.eval")
 
@@ -408,8 +409,7 @@ def _step_dims(action_names: Sequence[str]) -> list[int]:
 def _rate_dims(action_names: Sequence[str]) -> list[int]:
     """Delta dims (``dx``, ``dy``, ``dz``, ...: a displacement per step) are rates for the controller: scaled by the
     playback speed when it slows down, and held at 0 (not repeated) while it is starved."""
-    names = {"dx", "dy", "dz", "droll", "dpitch", "dyaw", "drx", "dry", "drz"}
-    return [i for i, n in enumerate(action_names) if n.lower() in names or n.lower().startswith("delta_")]
+    return rate_dims(action_names)
 
 
 def run_episode(

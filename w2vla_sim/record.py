@@ -19,11 +19,16 @@ one task string per episode (the env's language instruction). The layout seeds u
 **Perturbed execution** (``Perturbation``; ``--exec-delay-max D``, ``--exec-noise S``): the expert's demonstrations
 never leave its own states, so a policy trained on them has never seen a recovery, and a chunk played late (a
 round trip of 80 ms is 6.4 ticks at 80 Hz) pushes it where it gets stuck. With a perturbation the env executes
-the expert's action of ``d`` ticks earlier (``d`` drawn per episode from 0..D, what a policy round trip of ``d``
-ticks does) plus Gaussian noise of std ``S`` on the delta dimensions, while the recorded ``action`` stays the
-expert's action for the recorded state: the data then holds the expert's corrections from perturbed states
-(DART, Laskey et al. 2017, injects noise the same way). Draws come from the layout seed, so a dataset is the same
-for any worker count.
+the expert's action of ``d`` ticks earlier (``d`` drawn per episode from 0..D env ticks, what a policy round trip
+of ``d`` ticks does; for the first ``d`` ticks the delta dimensions are 0, as a policy waiting for its first chunk
+holds still; the gripper is delayed with the arm) plus Gaussian noise of std ``S`` on ``dx``, ``dy``, ``dz``
+(clipped to [-1, 1]), while the recorded ``action`` stays the expert's action for the recorded state: the data
+then holds the expert's corrections from perturbed states (DART, Laskey et al. 2017, injects noise the same way).
+Draws come from the layout seed and the env name, so a dataset is the same for any worker count and the tasks of
+one recording draw differently. Episodes the perturbed expert fails are skipped like any other, so the kept
+delays lean towards small ones (``meta/w2vla_layouts.json`` lists each kept episode's). Only envs whose expert
+acts on the current state take a perturbation (``SimEnv.expert_closed_loop``: not gym-aloha's, which replays a
+plan).
 
 ``workers > 1`` runs episodes in separate processes (spawned, one env each); results are consumed in seed
 order, so the dataset is the same for any worker count. Image size: 128 by default (the tiny preset resizes to
@@ -37,6 +42,7 @@ import multiprocessing as mp
 import shutil
 import sys
 import time
+import zlib
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import dataclass, field
@@ -45,7 +51,7 @@ from typing import Any
 
 import numpy as np
 
-from w2vla_sim.base import EnvSpec, Expert, SimEnv
+from w2vla_sim.base import TRANSLATION_NAMES, EnvSpec, Expert, SimEnv, rate_dims
 from w2vla_sim.layouts import LayoutRefused, layout_seeds, write_layouts
 
 log = logging.getLogger(__name__)
@@ -53,29 +59,54 @@ log = logging.getLogger(__name__)
 DEFAULT_SIZE = 128
 DEFAULT_TAIL = 5
 WriterFactory = Callable[..., Any]
-# Names of the delta (per-step displacement) action dimensions: the ones --exec-noise perturbs.
-DELTA_NAMES = frozenset({"dx", "dy", "dz", "droll", "dpitch", "dyaw", "drx", "dry", "drz"})
 
 
 @dataclass(frozen=True)
 class Perturbation:
     """How the executed action differs from the recorded (expert) one; see the module docstring."""
 
-    delay_max: int = 0  # ticks: each episode executes the expert's action of d ~ U{0..delay_max} ticks earlier
-    noise_std: float = 0.0  # Gaussian noise on the delta dimensions of the executed action (actions are in [-1, 1])
+    delay_max: int = 0  # env ticks: each episode executes the expert's action of d ~ U{0..delay_max} ticks earlier
+    noise_std: float = 0.0  # Gaussian noise on dx, dy, dz of the executed action (actions are in [-1, 1])
 
     def __post_init__(self) -> None:
-        if self.delay_max < 0:
-            raise ValueError(f"exec_delay_max: expected >= 0 ticks, got {self.delay_max}")
-        if not self.noise_std >= 0:
-            raise ValueError(f"exec_noise: expected >= 0, got {self.noise_std}")
+        if isinstance(self.delay_max, bool) or not isinstance(self.delay_max, (int, np.integer)) or self.delay_max < 0:
+            raise ValueError(f"exec_delay_max: expected an integer >= 0 (env ticks), got {self.delay_max!r}")
+        if not (np.isfinite(self.noise_std) and self.noise_std >= 0):
+            raise ValueError(f"exec_noise: expected a finite std >= 0, got {self.noise_std!r}")
 
     @property
     def active(self) -> bool:
         return self.delay_max > 0 or self.noise_std > 0
 
-    def rng(self, seed: int) -> np.random.Generator:
-        return np.random.default_rng([int(seed), 0x57A2])
+    def rng(self, seed: int, env_name: str) -> np.random.Generator:
+        """The episode's draws: from the layout seed and the env name (the tasks of one recording differ)."""
+        return np.random.default_rng([int(seed), zlib.crc32(env_name.encode()), 0x57A2])
+
+    def check(self, env: SimEnv) -> None:
+        """ValueError naming the option when it cannot apply to ``env`` (see ``record``)."""
+        if not self.active:
+            return
+        spec = env.spec
+        if not env.expert_closed_loop:
+            raise ValueError(
+                f"exec_delay_max / exec_noise: the expert of {spec.name} replays a plan made at reset, so it cannot "
+                "label a recovery from a perturbed state; expected an env with a closed-loop expert (Meta-World, LIBERO)"
+            )
+        if self.delay_max >= spec.max_episode_steps:
+            raise ValueError(
+                f"exec_delay_max: expected fewer ticks than the episode limit of {spec.name} "
+                f"({spec.max_episode_steps}), got {self.delay_max}"
+            )
+        if self.noise_std > 0 and not translation_dims(spec.action_names):
+            raise ValueError(
+                f"exec_noise: {spec.name} has no dx, dy, dz action dimensions to perturb "
+                f"(its actions: {', '.join(spec.action_names)}), got {self.noise_std:g}"
+            )
+
+
+def translation_dims(action_names: Sequence[str]) -> list[int]:
+    """Indices of ``dx``, ``dy``, ``dz``: the dimensions ``--exec-noise`` perturbs."""
+    return [i for i, n in enumerate(action_names) if n.lower() in TRANSLATION_NAMES]
 
 
 NO_PERTURBATION = Perturbation()
@@ -120,9 +151,10 @@ def run_expert_episode(
     actions: list[np.ndarray] = []
     labels: list[np.ndarray] = []  # every expert action so far (the delayed execution reads them)
     success_step: int | None = None
-    rng = perturbation.rng(seed)
+    rng = perturbation.rng(seed, spec.name)
     delay = int(rng.integers(0, perturbation.delay_max + 1)) if perturbation.delay_max else 0
-    noisy = [i for i, n in enumerate(spec.action_names) if n.lower() in DELTA_NAMES]
+    noisy = translation_dims(spec.action_names)
+    rates = rate_dims(spec.action_names)
     for t in range(spec.max_episode_steps):
         action = np.asarray(expert.act(), dtype=np.float32)
         if keep_frames:
@@ -134,9 +166,11 @@ def run_expert_episode(
         if perturbation.active:
             labels.append(action)
             executed = labels[max(0, t - delay)].copy()
+            if t < delay:  # nothing has arrived yet: hold still (rates 0), as a policy waiting for its first chunk
+                executed[rates] = 0.0
             if perturbation.noise_std > 0 and noisy:
-                executed[noisy] += rng.normal(0.0, perturbation.noise_std, len(noisy)).astype(np.float32)
-            executed = np.clip(executed, -1.0, 1.0).astype(np.float32)
+                noise = rng.normal(0.0, perturbation.noise_std, len(noisy)).astype(np.float32)
+                executed[noisy] = np.clip(executed[noisy] + noise, -1.0, 1.0)
         obs, _, _, truncated, info = env.step(executed)
         if info["success"] and success_step is None:
             success_step = t + 1
@@ -368,7 +402,8 @@ def record(
     counts of the summary are then totals, ``env`` is the list of names and ``per_env`` has each env's counts.
 
     The summary has ``episodes`` (written), ``successes`` (successful attempts, = episodes), ``attempts``,
-    ``success_rate`` (successes / attempts: the expert's own success rate on the layouts it tried), ``frames``,
+    ``success_rate`` (successes / attempts: the expert's own success rate on the layouts it tried, under the
+    perturbation when there is one), ``frames``,
     ``seconds`` (wall, start-up and writing included), ``seconds_per_episode`` (wall / attempts),
     ``rollout_seconds_per_episode`` (mean env + expert + render time), ``out``, ``env``,
     ``size``, ``fps``, ``failed_seeds`` and ``refused_seeds``.
@@ -402,6 +437,7 @@ def record(
         env = make_env(name, **kwargs)  # the spec; also the in-process env when workers == 1
         try:
             spec: EnvSpec = env.spec
+            perturbation.check(env)
             if first is None:
                 first = spec
                 _prepare_out(out, overwrite)

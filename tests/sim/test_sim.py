@@ -5,6 +5,7 @@ MUJOCO_GL=egl python -m pytest tests/sim/test_sim.py -q
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 from typing import ClassVar
@@ -285,10 +286,13 @@ def test_record_through_real_lerobot_writer(tmp_path):
 
 
 def test_perturbed_execution_records_the_experts_action_for_the_state_it_reached():
-    """--exec-delay-max / --exec-noise: the env executes the expert's action of d ticks earlier plus noise on dx, dy,
-    dz, and the dataset keeps the expert's own action for each recorded state. Replaying the executed actions
-    (rebuilt from the labels, d and the layout's noise draws) from the same reset reproduces every recorded state;
-    the unperturbed expert reaches other states on the same layout."""
+    """--exec-delay-max / --exec-noise: the env executes the expert's action of d ticks earlier (rates held at 0 for
+    the first d ticks) plus noise on dx, dy, dz, and the dataset keeps the expert's own action for each recorded
+    state. Replaying the executed actions (rebuilt from the labels, d and the layout's noise draws) from the same
+    reset reproduces every recorded state, and the (stateless) expert asked at each replayed state gives the
+    recorded label; the unperturbed expert reaches other states on the same layout."""
+    from types import SimpleNamespace
+
     from w2vla_sim.record import Perturbation
 
     pert = Perturbation(delay_max=4, noise_std=0.1)
@@ -301,18 +305,43 @@ def test_perturbed_execution_records_the_experts_action_for_the_state_it_reached
                 break
         assert res.success and res.delay > 0, "no layout with a delay the expert still solves"
         labels, states = res.frames["action"], res.frames["observation.state"]
-        rng = pert.rng(seed)
+        rng = pert.rng(seed, e.spec.name)
         assert int(rng.integers(0, pert.delay_max + 1)) == res.delay
         obs = e.reset(seed)
+        expert.reset()
         for t in range(len(labels)):
             np.testing.assert_allclose(obs["state"], states[t], atol=1e-5, err_msg=f"step {t}")
+            np.testing.assert_allclose(expert.act(), labels[t], atol=1e-5, err_msg=f"label {t}")
             executed = labels[max(0, t - res.delay)].copy()
-            executed[:3] += rng.normal(0.0, pert.noise_std, 3).astype(np.float32)
-            obs, *_ = e.step(np.clip(executed, -1.0, 1.0).astype(np.float32))
+            if t < res.delay:
+                executed[:3] = 0.0  # dx, dy, dz: nothing has arrived yet
+            executed[:3] = np.clip(executed[:3] + rng.normal(0.0, pert.noise_std, 3).astype(np.float32), -1, 1)
+            obs, *_ = e.step(executed.astype(np.float32))
         plain = run_expert_episode(e, expert, seed, tail=0)
+        # options that cannot apply are refused by name before anything is recorded
+        with pytest.raises(ValueError, match="exec_delay_max: expected fewer ticks than the episode limit"):
+            Perturbation(delay_max=e.spec.max_episode_steps).check(e)
+        with pytest.raises(ValueError, match="replays a plan made at reset"):
+            pert.check(SimpleNamespace(spec=e.spec, expert_closed_loop=False))
+        joints = dataclasses.replace(e.spec, action_names=("j0", "j1", "j2", "grip"))
+        with pytest.raises(ValueError, match="exec_noise: .* has no dx, dy, dz"):
+            Perturbation(noise_std=0.1).check(SimpleNamespace(spec=joints, expert_closed_loop=True))
     finally:
         e.close()
     n = min(len(states), len(plain.frames["observation.state"]))
     assert not np.allclose(plain.frames["observation.state"][:n], states[:n], atol=1e-3)
-    with pytest.raises(ValueError, match="exec_delay_max"):
-        Perturbation(delay_max=-1)
+    for bad in ({"delay_max": -1}, {"delay_max": 2.5}, {"noise_std": float("inf")}, {"noise_std": -0.1}):
+        with pytest.raises(ValueError, match="exec_delay_max|exec_noise"):
+            Perturbation(**bad)
+    # the tasks of one recording draw differently for the same layout
+    a, b = (Perturbation(8, 0.1).rng(seed, n).normal(size=4) for n in ("metaworld/reach-v3", "metaworld/push-v3"))
+    assert not np.allclose(a, b)
+
+
+def test_record_cli_names_a_bad_perturbation_flag(tmp_path, capsys):
+    from w2vla_sim.cli import main
+
+    rc = main(["record", "--episodes", "1", "--out", str(tmp_path / "d"), "--exec-delay-max", "-1", "--no-progress"])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "exec_delay_max" in err and "-1" in err and "Traceback" not in err
