@@ -4,7 +4,7 @@
 - `api.EngineAPI`: the typed interface every transport is written against (the engine implements it).
 - `sessions.SessionStore`: each robot's server-side wrist history (TTL, cap, strict step order).
 - `preprocess.Preprocessor`: a validated `Observation` -> the model's `Batch` (sizes, normalization, history).
-- `rtc`: the guidance weights for real-time chunking.
+- RTC guidance on the frozen prefix is the model's (`w2vla_core.action_head.rtc`); the engine passes the prefix.
 
 `from w2vla_server.engine import Engine` works without spelling `core`; the heavy module (torch, the model) is
 imported only when one of its names is asked for, so `engine.api` stays light for the transports.
