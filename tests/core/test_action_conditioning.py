@@ -115,12 +115,21 @@ def test_training_gives_the_prefix_clean_and_takes_the_loss_on_the_rest_only(mon
     torch.testing.assert_close(loss.detach(), sq.mean(), rtol=1e-4, atol=1e-6)
 
 
-def test_without_prefix_training_the_loss_draws_and_computes_as_before():
+def test_without_prefix_training_the_loss_is_the_plain_flow_matching_mse(monkeypatch):
+    """prefix_max_delay = 0: no prefix reaches the velocity net, every entry of x is noised, and the loss is the
+    MSE against v = A - eps over all entries (eps recovered from x with the loss's own tau draws)."""
+    head = _head(0)
+    loss, seen, target_actions = _spy_loss(head, monkeypatch)
+    assert seen["prefix_len"] is None or int(seen["prefix_len"].abs().max()) == 0
+    tau = head.sample_tau(8, generator=torch.Generator().manual_seed(5))
+    t = tau[:, None, None]
+    assert not torch.allclose(seen["x"][:, :1], target_actions[:, :1])  # the first action is noised too
+    eps = (seen["x"] - t * target_actions) / (1 - t)
+    torch.testing.assert_close(
+        loss.detach(), ((seen["pred"] - (target_actions - eps)) ** 2).mean(), rtol=1e-4, atol=1e-6
+    )
     ctx, state, actions = _inputs()
     plain = _head(0).loss(ctx, None, actions, state=state, generator=torch.Generator().manual_seed(3))
-    # the same weights with an explicit 0 are the same head: identical numbers
-    again = _head(0).loss(ctx, None, actions, state=state, generator=torch.Generator().manual_seed(3))
-    assert torch.equal(plain, again)
     conditioned = _head(4).loss(ctx, None, actions, state=state, generator=torch.Generator().manual_seed(3))
     assert not torch.equal(conditioned, plain)
 

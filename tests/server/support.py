@@ -373,6 +373,30 @@ REAL_TRANSPORTS = ("http", "zenoh", "openpi", "starvla")
 ATOL = 1e-4
 
 
+def run_robots(robot, n: int = 8, timeout_s: float = 60.0) -> None:
+    """Run ``robot(k)`` for k in 0..n-1 on n threads and fail naming every robot that raised or did not finish: an
+    exception in a plain ``threading.Thread`` only warns, so a test that joins its threads would pass without it."""
+    errors: dict[int, str] = {}
+    done: set[int] = set()
+
+    def body(k: int) -> None:
+        try:
+            robot(k)
+        except BaseException as e:  # noqa: BLE001 - reported below, with the robot's number
+            errors[k] = repr(e)
+        else:
+            done.add(k)
+
+    threads = [threading.Thread(target=body, args=(k,), daemon=True) for k in range(n)]
+    for t in threads:
+        t.start()
+    deadline = time.monotonic() + timeout_s
+    for t in threads:
+        t.join(max(0.0, deadline - time.monotonic()))
+    assert not errors, f"robots raised: {errors}"
+    assert done == set(range(n)), f"robots that did not finish within {timeout_s:g} s: {sorted(set(range(n)) - done)}"
+
+
 def assert_matches_reference(testing, engine, observations, actions) -> None:
     """`actions` equal in-process inference on `observations` (the session's own frames, seeded noise)."""
     ref = testing.reference_chunk(engine, observations)

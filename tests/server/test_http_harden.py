@@ -89,20 +89,30 @@ def peak_rss_mb() -> float:
 
 
 # ----------------------------------------------------------------------------------------------- 1. image bombs
-def test_png_bomb_is_refused_from_its_header_before_decoding(client):
+def test_png_bomb_is_refused_from_its_header_before_decoding(client, monkeypatch):
     """13000 x 13000 1-bit PNG, 20 KB (Pillow's own bomb check stops only above 2 x 89.5 M pixels): before, it was
-    decoded in full on the event loop (1.8 GB, 2-7 s, /healthz blocked) and then refused for its shape."""
+    decoded in full on the event loop (1.8 GB, 2-7 s, /healthz blocked) and then refused for its shape. A spy on
+    Pillow's pixel decoding shows a small PNG decoded on this path and the bomb never."""
+    from PIL import ImageFile
+
+    decoded: list[tuple[int, int]] = []
+    load = ImageFile.ImageFile.load
+
+    def spy(self):
+        decoded.append(self.size)
+        return load(self)
+
+    monkeypatch.setattr(ImageFile.ImageFile, "load", spy)
+    r = client.post("/v1/act", json=obs(images={"main": png(mode="RGB"), "wrist": frame()}, stateless=True))
+    assert (SIZE, SIZE) in decoded, (r.status_code, decoded)  # the spy sees this path's decoding
+    decoded.clear()
     bomb = png(mode="1", size=(13000, 13000))
     assert len(bomb) < 40_000
-    rss = peak_rss_mb()
-    t = time.perf_counter()
     r = client.post("/v1/act", json=obs(images={"main": bomb, "wrist": frame()}, stateless=True))
-    dt = time.perf_counter() - t
     d = r.json()
     assert r.status_code == 400 and d["field"] == "images['main']", r.text
     assert "at most 128 px per side" in d["expected"] and "13000 x 13000" in d["got"], d
-    assert dt < 1.0, f"{dt:.2f} s: decoded?"
-    assert peak_rss_mb() - rss < 400
+    assert (13000, 13000) not in decoded
 
 
 def test_nested_list_image_size_is_checked_before_asarray(client):

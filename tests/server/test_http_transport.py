@@ -7,6 +7,7 @@ from __future__ import annotations
 import base64
 import io
 import json
+import re
 import socket
 import threading
 import time
@@ -18,7 +19,7 @@ httpx = pytest.importorskip("httpx")
 pytest.importorskip("fastapi")
 pytest.importorskip("uvicorn")
 
-from support import FakeEngine, make_obs
+from support import FakeEngine, make_obs, run_robots
 
 from w2vla_client import codec, errors
 from w2vla_client.proto.w2vla.v1 import policy_pb2 as pb
@@ -382,10 +383,11 @@ def test_token_required_except_on_probes(server, engine):
 
 def test_metrics_is_prometheus_text(client, engine):
     sid = new_session(client)
+    n0 = engine.requests  # the module's engine: earlier tests counted too
     act_pb(client, sid, make_obs(engine, sid, 0))
     r = client.get("/metrics")
     assert r.status_code == 200 and r.headers["content-type"].startswith("text/plain")
-    assert "w2vla_fake_requests_total 1" in r.text
+    assert re.search(rf"^w2vla_fake_requests_total {n0 + 1}$", r.text, re.M), r.text
     assert 'w2vla_http_replies_total{route="act",code="OK"}' in r.text
 
 
@@ -470,9 +472,7 @@ def test_eight_concurrent_sessions_each_see_their_own_history(server, engine):
                 if ch.start_step != step or abs(ch.actions[0, 2] - 10 * (k + 1) / 255) > 1e-6:
                     failures.append((k, step, ch.actions[0, 2]))
 
-    ts = [threading.Thread(target=robot, args=(k,)) for k in range(8)]
-    [t.start() for t in ts]
-    [t.join() for t in ts]
+    run_robots(robot, 8)
     assert not failures
 
 

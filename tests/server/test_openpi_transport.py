@@ -27,7 +27,7 @@ from openpi_client.runtime.environment import Environment
 from openpi_client.runtime.runtime import Runtime
 from openpi_client.runtime.subscriber import Subscriber
 from openpi_client.websocket_client_policy import WebsocketClientPolicy
-from support import FakeEngine
+from support import FakeEngine, run_robots
 from websockets.exceptions import ConnectionClosed, ConnectionClosedError, InvalidStatus
 from websockets.sync.client import connect
 
@@ -443,9 +443,7 @@ def test_eight_concurrent_robots_keep_their_own_history(port, engine):
                 failures.append((k, step))
         policy._ws.close()
 
-    ts = [threading.Thread(target=robot, args=(k,)) for k in range(8)]
-    [t.start() for t in ts]
-    [t.join() for t in ts]
+    run_robots(robot, 8)
     assert not failures
 
 

@@ -147,9 +147,10 @@ def test_argument_handling():
         cli_args.build_parser().parse_args(["--grpc-port", "70000"])
 
 
-def test_no_ckpt_falls_back_to_random_preset_with_a_warning(caplog):
-    if launch.bundled_checkpoint("tiny") is not None:
-        pytest.skip("a bundled tiny checkpoint exists")
+def test_no_ckpt_falls_back_to_random_preset_with_a_warning(caplog, monkeypatch):
+    """Without --ckpt and without a bundled checkpoint of the preset: random weights, said loudly. (The repository
+    bundles a tiny checkpoint, so the test hides it rather than skipping.)"""
+    monkeypatch.setattr(launch, "bundled_checkpoint", lambda preset: None)
     with caplog.at_level("WARNING", logger="w2vla_server"):
         model, source = launch.load_model(None, "tiny")
     assert "random tiny" in source and "RANDOM weights" in caplog.text

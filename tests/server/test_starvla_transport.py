@@ -7,7 +7,6 @@ token, health, concurrent robots."""
 
 from __future__ import annotations
 
-import threading
 import time
 import urllib.request
 from dataclasses import replace
@@ -18,7 +17,7 @@ import pytest
 pytest.importorskip("websockets")
 msgpack = pytest.importorskip("msgpack")
 
-from support import STARVLA_TOKEN, FakeEngine, StarVLAStyleClient
+from support import STARVLA_TOKEN, FakeEngine, StarVLAStyleClient, run_robots
 from websockets.exceptions import ConnectionClosedError, InvalidStatus
 
 from w2vla_server.transports.starvla_ws import serve_starvla
@@ -342,7 +341,5 @@ def test_client_leaving_mid_request_and_concurrent_robots(server, engine):
                 failures.append((k, step))
         rc.close()
 
-    ts = [threading.Thread(target=robot, args=(k,)) for k in range(8)]
-    [t.start() for t in ts]
-    [t.join() for t in ts]
+    run_robots(robot, 8)
     assert not failures

@@ -8,7 +8,6 @@ import json
 import os
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -17,7 +16,7 @@ import pytest
 
 zenoh = pytest.importorskip("zenoh")
 
-from support import FakeEngine, make_obs
+from support import FakeEngine, make_obs, run_robots
 
 from w2vla_client import codec, errors
 from w2vla_client.proto.w2vla.v1 import policy_pb2 as pb
@@ -259,9 +258,7 @@ def test_eight_concurrent_sessions(zsession, engine):
             if not ok or c.start_step != step or abs(c.actions[0, 2] - 10 * (k + 1) / 255) > 1e-6:
                 failures.append((k, step))
 
-    ts = [threading.Thread(target=robot, args=(k,)) for k in range(8)]
-    [t.start() for t in ts]
-    [t.join() for t in ts]
+    run_robots(robot, 8)
     assert not failures
 
 
