@@ -83,11 +83,6 @@ def tensor(shape, data: bytes = b"", dtype: str = "uint8") -> dict:
     return {"dtype": dtype, "shape": shape, "data": base64.b64encode(data).decode()}
 
 
-def peak_rss_mb() -> float:
-    with open("/proc/self/status") as f:
-        return next(int(line.split()[1]) / 1024 for line in f if line.startswith("VmHWM"))
-
-
 # ----------------------------------------------------------------------------------------------- 1. image bombs
 def test_png_bomb_is_refused_from_its_header_before_decoding(client, monkeypatch):
     """13000 x 13000 1-bit PNG, 20 KB (Pillow's own bomb check stops only above 2 x 89.5 M pixels): before, it was
