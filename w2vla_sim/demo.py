@@ -53,6 +53,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = argparse.ArgumentParser(
         prog="w2vla-demo",
+        allow_abbrev=False,  # --seed seeds the server; abbreviations of --seed-offset etc. are not accepted
         description="Serve the bundled W2-VLA checkpoint and evaluate "
         "it in closed loop on fresh Meta-World layouts over gRPC.",
     )

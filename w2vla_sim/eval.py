@@ -89,7 +89,8 @@ BLENDS = ("crossfade", "rtc", "none")
 RTC_MODES = tuple(m for m in WIRE_RTC_MODES if m != "off")  # "off" is --blend crossfade / none
 HISTORY_PACES = ("playback", "ticks")
 # A session id is 1-64 of [A-Za-z0-9_-] (the server's rule); a prefix of 59 leaves room for "-<layout>" (< 1000).
-_SESSION_PREFIX = re.compile(r"[A-Za-z0-9_-]{1,59}")
+SESSION_PREFIX_MAX = 59
+_SESSION_PREFIX = re.compile(rf"[A-Za-z0-9_-]{{1,{SESSION_PREFIX_MAX}}}")
 
 
 # ----------------------------------------------------------------------------------------------- layouts
@@ -783,6 +784,7 @@ def save_success_chart(
 def build_parser(prog: str = "w2vla-eval") -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog=prog,
+        allow_abbrev=False,  # `--seed N` must not silently mean --seed-offset N (w2vla-demo's --seed seeds the server)
         description="Closed-loop evaluation of a W2-VLA server on fresh "
         "simulator layouts (see the module docstring for how latency maps onto sim time).",
         epilog="LIBERO's official protocol: w2vla-eval --suite SUITE --out DIR [--tasks ...] [--trials N] [--resume] "
@@ -872,7 +874,8 @@ def add_eval_arguments(p: argparse.ArgumentParser, episodes: int = 10) -> None:
         default="",
         metavar="PREFIX",
         help="run each episode in its own session PREFIX-<layout>: against a server started with --seed, every "
-        "episode's replies repeat from run to run (default: one server-assigned session, reset per episode)",
+        "episode's replies repeat from run to run. Two runs at once on one server need different prefixes (the same "
+        "id is one session: they would share its history). Default: one server-assigned session, reset per episode",
     )
     p.add_argument("--quiet", action="store_true", help="only the final JSON line")
 

@@ -375,7 +375,9 @@ def evaluate_suite(
 
 # ----------------------------------------------------------------------------------------------- CLI
 def build_parser(prog: str = "w2vla-eval") -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog=prog, description="The official LIBERO protocol through a W2-VLA server.")
+    p = argparse.ArgumentParser(
+        prog=prog, allow_abbrev=False, description="The official LIBERO protocol through a W2-VLA server."
+    )
     p.add_argument("--suite", required=True, choices=("libero_spatial", "libero_object", "libero_goal", "libero_10"))
     p.add_argument("--tasks", default=None, help="comma-separated task indices or names (default: all 10)")
     p.add_argument("--trials", type=int, default=FULL_TRIALS, help="fixed init states per task (default 50, all)")

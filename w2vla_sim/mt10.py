@@ -111,6 +111,15 @@ def evaluate_mt10(
     ``cfg.env`` and ``cfg.results`` are set per task; ``resume`` continues the files under ``out``;
     ``cfg.video`` (a path whose suffix, ``.mp4`` or ``.gif``, is kept) becomes ``out/videos/<task><suffix>``."""
     outdir = Path(out)
+    if cfg.session_prefix:  # "<prefix>-<task>" per task: checked for every task before hours of the first ones
+        longest = max((t.removesuffix("-v3") for t in tasks), key=len)
+        room = ev.SESSION_PREFIX_MAX - 1 - len(longest)
+        if len(cfg.session_prefix) > room:
+            raise ValueError(
+                f"--session-prefix: expected at most {room} characters with --suite mt10 (each task runs in sessions "
+                f"'<prefix>-<task>-<layout>', and '{longest}' is the longest task), got {len(cfg.session_prefix)} "
+                f"({cfg.session_prefix!r})"
+            )
     (outdir / "episodes").mkdir(parents=True, exist_ok=True)
     if not resume:
         held = sorted(p.name for p in (outdir / "episodes").glob("*.jsonl") if p.stat().st_size)
@@ -188,7 +197,9 @@ def evaluate_mt10(
 # ----------------------------------------------------------------------------------------------- CLI
 def build_parser(prog: str = "w2vla-eval") -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog=prog, description="Meta-World MT10 through a W2-VLA server: every task's success and their mean."
+        prog=prog,
+        allow_abbrev=False,
+        description="Meta-World MT10 through a W2-VLA server: every task's success and their mean.",
     )
     p.add_argument("--suite", required=True, choices=(SUITE,))
     p.add_argument("--tasks", default=None, help="comma-separated MT10 indices or names (default: all ten)")

@@ -47,7 +47,7 @@ from w2vla_client import codec, errors
 from w2vla_client.images import needs_resize, resize_uint8
 from w2vla_client.proto.w2vla.v1 import policy_pb2 as pb
 from w2vla_client.transports import TLS_SCHEMES, Transport, make_transport, parse_address
-from w2vla_client.types import ActionChunk, Metadata, Observation, Session
+from w2vla_client.types import SESSION_ID_RE, ActionChunk, Metadata, Observation, Session
 
 log = logging.getLogger("w2vla_client")
 
@@ -117,6 +117,8 @@ class W2VLAClient:
         self.reconnect_timeout_s = float(timeout_s if reconnect_timeout_s is None else reconnect_timeout_s)
         self.backoff_s = (float(backoff_s[0]), float(backoff_s[1]))
         self.on_session_recreated = on_session_recreated
+        if session_id and not SESSION_ID_RE.match(session_id):
+            raise ValueError(f"session_id: expected 1-64 letters, digits, '-' or '_', got {session_id!r}")
         self._requested_sid = session_id
         self._transport = (
             _transport
@@ -198,8 +200,11 @@ class W2VLAClient:
         """
         with self._lock:
             self._check_open()
-            if session_id is not None and not session_id:
-                raise ValueError("session_id: expected a non-empty id (or None: keep the current session), got ''")
+            if session_id is not None and not SESSION_ID_RE.match(session_id):
+                raise ValueError(
+                    "session_id: expected 1-64 letters, digits, '-' or '_' (or None: keep the current session), "
+                    f"got {session_id!r}"
+                )
             if session_id is not None and session_id != self._sid:
                 if self._session is not None:
                     try:

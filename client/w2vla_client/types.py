@@ -12,6 +12,7 @@ messages of `proto/w2vla/v1/policy.proto` and back.
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 from typing import Dict, Optional, Tuple
 
@@ -19,6 +20,8 @@ import numpy as np
 
 # The values of `RTCRequest.mode` the server accepts (the engine's dispatch is w2vla_core.action_head.rtc.MODES).
 RTC_MODES = ("vjp", "jacobian_free", "prefix", "off")
+# A session id: 1-64 letters, digits, '-' or '_' (the server refuses any other).
+SESSION_ID_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 
 
 @dataclass(frozen=True)

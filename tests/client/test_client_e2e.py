@@ -134,8 +134,14 @@ def test_reset_with_a_session_id_runs_the_next_episode_in_that_session(srv, tran
         assert again.session_id == ep_a and again.start_step == 0
         c.reset(session_id=ep_a)  # the current id: a plain reset of this session
         assert c.step == 0 and c.session_id == ep_a and c.act(obs).start_step == 0
-        with pytest.raises(ValueError, match="session_id: expected a non-empty id"):
-            c.reset(session_id="")
+        # an id the server would refuse fails here, naming the rule, and the client keeps its session (before, the
+        # reset took "has space" and every later act failed at the server until another reset)
+        for bad in ("", "has space", "x" * 65, "a/b"):
+            with pytest.raises(ValueError, match="session_id: expected 1-64 letters, digits"):
+                c.reset(session_id=bad)
+        assert c.session_id == ep_a and c.act(obs).start_step == 1
+    with pytest.raises(ValueError, match="session_id: expected 1-64 letters, digits"):
+        make_client(srv, transport, session_id="has space")
     np.testing.assert_allclose(again.actions, a.actions, atol=1e-6)
     assert not np.allclose(b.actions, a.actions, atol=1e-3)  # the session id is in the noise
 

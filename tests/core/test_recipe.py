@@ -181,7 +181,14 @@ def test_the_augmented_dataset_shifts_views_and_wrist_clips_together(textured):
 
 
 @pytest.mark.parametrize(
-    "flags", [["--set", "action_head.action_horizon=8"], ["--config", "train.json"], ["--ckpt", "runs/x"]]
+    "flags",
+    [
+        ["--set", "action_head.action_horizon=8"],
+        ["--config", "train.json"],
+        ["--ckpt", "runs/x"],
+        ["--eval-episodes", "1-2"],
+        ["--print-config"],
+    ],
 )
 def test_flags_a_recipe_would_drop_are_refused_by_name(flags, tmp_path, capsys):
     """--recipe left --set and --config out of its overrides (they are CLI-only keys) without a word, so a stage ran

@@ -274,6 +274,30 @@ def test_session_prefix_is_checked_and_names_the_run():
     assert ev.config_from_args(args).session_prefix == "lab"
 
 
+def test_eval_refuses_flag_abbreviations_so_seed_cannot_mean_seed_offset(capsys, tmp_path):
+    """argparse took `w2vla-eval --seed 1` as --seed-offset 1 (demo's --seed seeds the server; eval's parser had only
+    --seed-offset, which the abbreviation matched): the layouts moved and nothing was seeded."""
+    from w2vla_sim import mt10
+
+    with pytest.raises(SystemExit):
+        ev.build_parser().parse_args(["--seed", "1"])
+    assert "unrecognized arguments: --seed 1" in capsys.readouterr().err
+    assert ev.build_parser().parse_args(["--seed-offset", "1"]).seed_offset == 1
+    with pytest.raises(SystemExit):
+        mt10.build_parser().parse_args(["--suite", "mt10", "--out", str(tmp_path), "--seed", "1"])
+
+
+def test_mt10_checks_every_tasks_session_prefix_before_the_first_task(tmp_path):
+    """A 40-character --session-prefix passed the check, then failed at the seventh task (button-press-topdown makes
+    '<prefix>-<task>' longer than 59) after hours of the first six. Now refused up front, naming the flag."""
+    from w2vla_sim import mt10
+
+    cfg = ev.EvalConfig(session_prefix="p" * 40, episodes=1)
+    with pytest.raises(ValueError, match=r"--session-prefix: expected at most 38 characters with --suite mt10"):
+        mt10.evaluate_mt10(object(), cfg, tmp_path / "out", print_fn=None)
+    assert not (tmp_path / "out").exists()
+
+
 def test_demo_seed_is_refused_with_a_running_server(capsys):
     from w2vla_sim import demo
 

@@ -83,8 +83,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--recipe",
         metavar="NAME|FILE",
         help="run a training recipe: its stages in order on --dataset into --out (w2vla_core.train.recipe; "
-        "--list-recipes names the built-in ones); other training flags override every stage (--set, --config and "
-        "--ckpt are refused: edit a copy of the recipe instead)",
+        "--list-recipes names the built-in ones); other training flags override every stage (--set, --config, "
+        "--ckpt, --eval-episodes, --print-config are refused: edit a copy of the recipe instead)",
     )
     a("--list-recipes", action="store_true", help="print the built-in recipes and exit")
     a(
@@ -320,9 +320,14 @@ def _run_recipe(parser: argparse.ArgumentParser, ns: argparse.Namespace) -> int:
 
     if not getattr(ns, "dataset", None) or not getattr(ns, "out", None):
         parser.error("--recipe needs --dataset PATH and --out DIR")
-    ignored = [
-        f for f, k in (("--set", "model_set"), ("--config", "config"), ("--ckpt", "ckpt")) if getattr(ns, k, None)
-    ]
+    dropped = (
+        ("--set", "model_set"),
+        ("--config", "config"),
+        ("--ckpt", "ckpt"),
+        ("--eval-episodes", "eval_episodes"),
+        ("--print-config", "print_config"),
+    )
+    ignored = [f for f, k in dropped if getattr(ns, k, None)]
     if ignored:  # each stage has its own model and config: these would be dropped without a word
         print(
             f"w2vla-train: error: --recipe: {', '.join(ignored)} do not apply to a recipe (each stage sets its own "

@@ -27,7 +27,6 @@ recreated (evicted) id comes back as its former owner's, under the same quota.
 from __future__ import annotations
 
 import logging
-import re
 import threading
 import time
 import uuid
@@ -38,12 +37,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from w2vla_client.errors import InvalidObservationError, ResourceExhaustedError, SessionError, StepOrderError
-from w2vla_client.types import Session
+from w2vla_client.types import SESSION_ID_RE, Session
 from w2vla_core.data.history import HistoryRing
 
 logger = logging.getLogger(__name__)
 
-SESSION_ID_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 # How many evicted/closed ids are remembered for better error messages.
 _TOMBSTONES = 1024
 
