@@ -264,8 +264,10 @@ def load_model(
         if ck.extra.get("source") == "official":
             return ck, f"official run directory {ckpt} (step {ck.extra['step']}, dataset key {ck.extra['dataset']!r})"
         return ck, f"checkpoint {ckpt}"
-    if step is not None or unnorm_key is not None or vjepa is not None:
-        raise ValueError("--step / --unnorm-key / --vjepa need --ckpt (an official run directory)")
+    if step is not None or unnorm_key is not None or vjepa is not None or base_vlm is not None or trust_pickle:
+        raise ValueError(
+            "--step / --unnorm-key / --base-vlm / --vjepa / --trust-pickle need --ckpt (an official run directory)"
+        )
     found = bundled_checkpoint(preset) if bundled else None
     if found is not None:
         ck = load_checkpoint(found)

@@ -587,6 +587,29 @@ def test_serve_loads_a_pickled_step_file_without_vjepa_weights_with_its_flags(si
     ck, source = load_model_from_args(a, config_from_args(a))
     assert "official run directory" in source and "step 5" in source
     _same(single["model"], ck.model)
-    a = build_parser().parse_args(["--vjepa", str(tmp_path / "vjepa.pt")])
-    with pytest.raises(ValueError, match="need --ckpt"):
-        load_model_from_args(a, config_from_args(a))
+    for flags in (["--vjepa", str(tmp_path / "vjepa.pt")], ["--trust-pickle"], ["--base-vlm", "/vlm"]):
+        a = build_parser().parse_args(flags)  # without --ckpt they would be dropped without a word
+        with pytest.raises(ValueError, match="need --ckpt"):
+            load_model_from_args(a, config_from_args(a))
+
+
+def test_a_pickled_class_whose_module_is_missing_is_one_line_even_with_trust_pickle(tmp_path, monkeypatch):
+    """An official step file may pickle a starVLA class; with --trust-pickle and no starVLA here, torch.load raised
+    ModuleNotFoundError, which escaped w2vla-serve's (OSError, ValueError) handler as a traceback."""
+    import sys
+
+    from w2vla_core.official.rundir import load_step_file
+
+    mod = tmp_path / "w2vla_gone_module.py"
+    mod.write_text("class Trainer:\n    pass\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    import w2vla_gone_module
+
+    path = tmp_path / "steps_5_pytorch_model.pt"
+    torch.save({"model_state_dict": {"w": torch.zeros(2)}, "trainer": w2vla_gone_module.Trainer()}, path)
+    monkeypatch.delitem(sys.modules, "w2vla_gone_module")
+    mod.unlink()
+    with pytest.raises(OfficialFormatError, match="cannot be unpickled even with --trust-pickle: ModuleNotFoundError"):
+        load_step_file(path, trust_pickle=True)
+    with pytest.raises(OfficialFormatError, match="pass --trust-pickle"):
+        load_step_file(path)

@@ -185,6 +185,23 @@ def test_config_bounds_and_app_builder_arguments():
     assert rs.replica_tag("abc123.f00d") == "abc123" and rs.replica_tag("f00d") == ""
 
 
+def test_serve_run_refuses_random_paper_size_weights_and_untyped_checkpoint_choices(monkeypatch):
+    """`serve run ...:app_builder preset=w2vla-4b` (no ckpt) deployed random 4.97B weights, which w2vla-serve refuses;
+    and `trust_pickle=no` reached the replicas as the string "no", which is truthy: unpickling turned on."""
+    built = []
+    monkeypatch.setattr(rs, "build_app", lambda *a, **kw: built.append((a, kw)) or "app")
+    with pytest.raises(ValueError, match=r"random weights.*ckpt=DIR.*allow_random_init=true"):
+        rs.app_builder({"preset": "w2vla-4b"})
+    with pytest.raises(ValueError, match="trust_pickle: expected true or false, got 'no'"):
+        rs.app_builder({"ckpt": "/runs/w2", "trust_pickle": "no"})
+    with pytest.raises(ValueError, match="step: expected None or an int"):
+        rs.RayServeConfig(step="5")
+    assert built == []
+    assert rs.app_builder({"preset": "w2vla-4b", "allow_random_init": "true"}) == "app"
+    assert rs.app_builder({"ckpt": "/runs/w2", "trust_pickle": "true", "step": "5"}) == "app"
+    assert built[-1][1]["ray_config"].trust_pickle is True and built[-1][1]["ray_config"].step == 5
+
+
 def test_every_replica_loads_the_weights_the_flags_choose(monkeypatch):
     """`w2vla-serve --ray` dropped --step, --unnorm-key and --base-vlm: each replica loaded (ckpt, preset, seed)
     only, so an official run directory served its default step and statistics whatever the flags said. They now

@@ -167,11 +167,29 @@ def test_every_transport_starts_lazily_on_port_0():
         assert s.zenoh_endpoint.startswith("tcp/127.0.0.1:")
 
 
-def test_a_port_in_use_fails_with_a_clear_message():
+def test_a_port_in_use_fails_with_a_clear_message(capsys):
     with start_server(transports=("grpc",), warmup=False) as s:
         cfg = ServerConfig(grpc_port=s.grpc_port, http_port=None)
         with pytest.raises(launch.TransportError, match="--grpc-port.*cannot listen"):
             launch.start_transports(s.engine, cfg)
+    # a websocket port in use: the error came from the server thread as a RuntimeError, past start_transports'
+    # handler, so w2vla-serve printed a traceback and left the engine open
+    pytest.importorskip("websockets")
+    with start_server(transports=("openpi",), warmup=False) as s:
+        cfg = ServerConfig(grpc_port=None, http_port=None, openpi_port=s.handles["openpi"].port)
+        closed = []
+
+        class Engine:  # the server's engine, with close() recorded instead of done
+            def __getattr__(self, name):
+                return getattr(s.engine, name)
+
+            def close(self, timeout=None):
+                closed.append(timeout)
+
+        assert launch.start_transports_or_report(Engine(), cfg, "w2vla-serve") is None
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("w2vla-serve: --openpi-port: ") and "did not start" in err[0]
+        assert closed == [0]
 
 
 def test_openpi_key_adds_to_the_default_table_and_a_bad_target_is_a_clear_error():

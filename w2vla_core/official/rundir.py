@@ -171,8 +171,12 @@ def load_step_file(
             raise
         obj = torch.load(str(p), map_location="cpu", weights_only=not trust_pickle)  # legacy (non-zip) file
     except Exception as e:  # pickle.UnpicklingError and friends under weights_only
-        if trust_pickle:
-            raise
+        if trust_pickle:  # e.g. a pickled starVLA class while starVLA is not installed (ModuleNotFoundError)
+            raise OfficialFormatError(
+                f"{p}: cannot be unpickled even with --trust-pickle: {type(e).__name__}: {e}. A pickled object "
+                "needs its module importable here (install the package that defines it), or re-save the step file "
+                "with tensors only"
+            ) from e
         raise OfficialFormatError(
             f"{p}: cannot be read with torch.load(weights_only=True): {e}. If the file comes "
             "from a trusted source, pass --trust-pickle (trust_pickle=True)"

@@ -73,7 +73,7 @@ import numpy as np
 from w2vla_client import errors
 from w2vla_client.types import ActionChunk, Metadata, Observation, Session
 from w2vla_server.config import ServerConfig
-from w2vla_server.launch import checkpoint_choice
+from w2vla_server.launch import checkpoint_choice, random_weights_refusal
 
 try:
     import ray
@@ -175,6 +175,15 @@ class RayServeConfig:
         )
         check(self.failover_retries >= 0, "failover_retries", ">= 0")
         check(self.warmup_timeout_s > 0, "warmup_timeout_s", "> 0")
+        # `serve run ... key=value` parses values: `trust_pickle=no` must not turn into a truthy string
+        check(
+            self.step is None or (isinstance(self.step, int) and not isinstance(self.step, bool)),
+            "step",
+            "None or an int",
+        )
+        for name in ("unnorm_key", "base_vlm", "vjepa"):
+            check(getattr(self, name) is None or isinstance(getattr(self, name), str), name, "None or a string")
+        check(isinstance(self.trust_pickle, bool), "trust_pickle", "true or false")
 
     def bounds(self) -> tuple[int, int]:
         """(min, max) replicas; equal when not autoscaling."""
@@ -836,10 +845,19 @@ def _parse_value(v: str) -> Any:
 
 def app_builder(args: Mapping[str, str]) -> Any:
     """`serve run w2vla_server.scale.ray_serve:app_builder ckpt=DIR replicas=2 max_batch=8 num_gpus=1 ...`: keys of
-    `RayServeConfig` and `ServerConfig` (plus `ckpt`, `preset`) as `key=value`."""
+    `RayServeConfig` and `ServerConfig` (plus `ckpt`, `preset`, `allow_random_init`) as `key=value`. A paper-size
+    preset without `ckpt` is refused, as by w2vla-serve."""
     vals = {k: _parse_value(v) if isinstance(v, str) else v for k, v in dict(args).items()}
     ckpt = vals.pop("ckpt", None)
     preset = vals.pop("preset", "tiny") or "tiny"
+    allow_random_init = vals.pop("allow_random_init", False)
+    if not isinstance(allow_random_init, bool):
+        raise ValueError(f"allow_random_init: expected true or false, got {allow_random_init!r}")
+    refusal = random_weights_refusal(None if ckpt is None else str(ckpt), str(preset), allow_random_init)
+    if refusal:  # w2vla-serve's rule; here the flags are keys: ckpt=DIR or allow_random_init=true
+        raise ValueError(
+            refusal.replace("--ckpt DIR", "ckpt=DIR").replace("--allow-random-init", "allow_random_init=true")
+        )
     rfields = {f.name for f in dataclasses.fields(RayServeConfig)}
     sfields = {f.name for f in dataclasses.fields(ServerConfig)}
     unknown = sorted(set(vals) - rfields - sfields)

@@ -483,7 +483,10 @@ class WsHandle:
         )
         self._thread.start()
         if not self._started.wait(start_timeout_s) or self._error is not None:
-            raise RuntimeError(f"the {self.name} websocket server on {self.host}:{port} did not start: {self._error}")
+            what = f"the {self.name} websocket server on {self.host}:{port} did not start: {self._error}"
+            if isinstance(self._error, OSError):  # a port in use: the caller's error to report, by flag
+                raise OSError(self._error.errno, what)
+            raise RuntimeError(what)
         return self
 
     async def unpack(self, data: bytes) -> Any:
