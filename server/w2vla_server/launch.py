@@ -256,6 +256,12 @@ def load_model(
     from w2vla_core.checkpoint import load_checkpoint
 
     torch_dtype = None if dtype is None else getattr(torch, dtype)
+    if device is not None and device.startswith("cuda") and not torch.cuda.is_available():
+        # model.to("cuda") would raise torch's AssertionError("Torch not compiled with CUDA enabled"): a traceback
+        raise ValueError(
+            f"--device: expected a device this torch can use, got {device!r} (torch {torch.__version__} sees no CUDA "
+            "GPU); pass --device cpu, or install a CUDA build of torch"
+        )
     if ckpt:
         ck = load_checkpoint(
             ckpt, step=step, unnorm_key=unnorm_key, base_vlm=base_vlm, vjepa=vjepa, trust_pickle=trust_pickle

@@ -127,3 +127,30 @@ def test_serve_loads_the_model_with_every_w2vla_serve_model_flag(monkeypatch, ca
     calls.clear()
     assert zf.main(base + ["--preset", "w2vla-4b"]) == 2  # no --ckpt: refused before anything is built
     assert "--allow-random-init" in capsys.readouterr().err and calls == []
+
+
+def test_serve_exits_1_without_announcing_when_the_warm_up_fails(monkeypatch, capsys):
+    """`zenoh_fanout serve` announced a server whose warm-up had failed and ran forever (w2vla-serve exits 1)."""
+    import w2vla_server.engine as engine_pkg
+    from w2vla_server import launch
+
+    closed, announced = [], []
+
+    class FailedEngine:
+        state = "failed"
+
+        def __init__(self, model, cfg):
+            pass
+
+        def start(self, wait=False):
+            return self
+
+        def close(self, timeout=None):
+            closed.append(timeout)
+
+    monkeypatch.setattr(launch, "load_model", lambda *a, **kw: (object(), "a test model"))
+    monkeypatch.setattr(engine_pkg, "Engine", FailedEngine, raising=False)
+    monkeypatch.setattr(zf, "announce", lambda *a, **kw: announced.append(a))
+    base = ["serve", "--router", "tcp/127.0.0.1:1", "--name", "gpu0", "--no-grpc", "--no-http"]
+    assert zf.main(base) == 1
+    assert "warm-up failed" in capsys.readouterr().err and closed == [0] and announced == []

@@ -339,3 +339,15 @@ def test_a_paper_size_preset_without_weights_is_refused_in_one_line(capsys):
     assert launch.random_weights_refusal("/some/ckpt", "w2vla-4b", allow_random_init=False) is None
     rc = cli.main(["--preset", "nope", "--no-http", "--grpc-port", "0"])
     assert rc == 2 and "nope" in capsys.readouterr().err
+
+
+def test_device_cuda_on_a_torch_without_cuda_is_one_line(capsys):
+    """`--device cuda` with a CPU build of torch: model.to("cuda") raised torch's AssertionError, outside the
+    (OSError, ValueError) the entry points report, so w2vla-serve printed a traceback."""
+    import torch
+
+    if torch.cuda.is_available():
+        pytest.skip("this machine has CUDA: the refusal does not apply")
+    assert cli.main(["--device", "cuda", "--no-http", "--grpc-port", "0", "--no-warmup"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--device" in err[0] and "'cuda'" in err[0] and "--device cpu" in err[0], err

@@ -253,19 +253,26 @@ def _cmd_serve(a: argparse.Namespace, rest: list[str]) -> int:
         tune_malloc()
     try:
         model, source = load_model_from_args(sa, cfg)
+        engine = Engine(model, cfg)
     except (OSError, ValueError) as e:
         print(f"zenoh_fanout serve: {e}", file=sys.stderr)
         return 2
-    engine = Engine(model, cfg).start(wait=True)
+    engine.start(wait=True)
+    if engine.state == "failed":  # as w2vla-serve: never announce a server that cannot answer
+        engine.close(timeout=0)
+        print("zenoh_fanout serve: the engine's warm-up failed (see the log)", file=sys.stderr)
+        return 1
     handles = start_transports_or_report(engine, cfg, "zenoh_fanout serve")
     if handles is None:
         return 2
-    ann = announce(engine, a.router, a.name, a.fleet, prefix)
-    print(f"{a.name}: {source} under {prefix}/* via {', '.join(a.router)}", flush=True)
+    ann = None
     try:
+        ann = announce(engine, a.router, a.name, a.fleet, prefix)
+        print(f"{a.name}: {source} under {prefix}/* via {', '.join(a.router)}", flush=True)
         _wait_for_signal()
     finally:
-        ann.close()
+        if ann is not None:
+            ann.close()
         engine.close(cfg.drain_timeout_s)
         stop_transports(handles, 2.0)
     return 0
