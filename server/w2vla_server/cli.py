@@ -10,6 +10,8 @@ import threading
 
 from w2vla_server.args import build_parser, config_from_args
 from w2vla_server.launch import (
+    TransportError,
+    check_tls,
     dependency_error,
     load_model_from_args,
     random_weights_refusal,
@@ -39,6 +41,11 @@ def main(argv: list[str] | None = None) -> int:
         if err:
             print(f"w2vla-serve: {err}", file=sys.stderr)
             return 2
+    try:
+        check_tls(cfg)  # before the model loads: a mistyped --tls-key costs no waiting
+    except TransportError as e:
+        print(f"w2vla-serve: {e}", file=sys.stderr)
+        return 2
     if not args.no_malloc_tuning:
         from w2vla_client.tuning import tune_malloc
 

@@ -181,17 +181,23 @@ def handle_address(handle: Any) -> str:
     return f"port {getattr(handle, 'port', '?')}"
 
 
+def check_tls(cfg: ServerConfig) -> None:
+    """TransportError naming --tls-cert/--tls-key when the files are unreadable, not PEM, encrypted or not a pair,
+    and a transport that serves TLS is on. Cheap: the entry points call it before loading the model, too."""
+    tls = tls_files(cfg)
+    if tls is not None and any(n in ("grpc", "http", "openpi", "starvla") for n in cfg.enabled_transports()):
+        try:
+            tls.ssl_context()
+        except OSError as e:
+            raise TransportError(str(e)) from None
+
+
 def start_transports(engine: EngineAPI, cfg: ServerConfig) -> dict[str, Any]:
     """Start every transport `cfg` switches on; returns name -> handle (each has `.port` and `.stop(timeout_s)`).
 
     On a failure the ones already started are stopped and TransportError is raised.
     """
-    tls = tls_files(cfg)
-    if tls is not None and any(n in ("grpc", "http", "openpi", "starvla") for n in cfg.enabled_transports()):
-        try:  # here, once: the websocket ports would load the files in their server thread (a traceback)
-            tls.ssl_context()
-        except OSError as e:  # unreadable, not PEM, or a key that is not the certificate's: names the flags
-            raise TransportError(str(e)) from None
+    check_tls(cfg)  # the websocket ports would load the files in their server thread (a traceback)
     handles: dict[str, Any] = {}
     try:
         for name in cfg.enabled_transports():

@@ -133,3 +133,33 @@ def test_bad_files_stop_start_up_in_one_line_naming_the_flags(cert, tmp_path, po
     cfg = ServerConfig(host="127.0.0.1", tls_cert=str(junk), tls_key=cert.key, **ports)
     with pytest.raises(TransportError, match=r"--tls-cert/--tls-key: .* are not a PEM certificate"):
         start_transports(FakeEngine(), cfg)
+
+
+def test_tls_files_are_checked_before_the_model_and_an_encrypted_key_never_prompts(cert, tmp_path, capsys):
+    """A mistyped --tls-key was reported only after the model had loaded (minutes for the 4B preset), and an
+    encrypted key made Python prompt for a passphrase on the server's terminal."""
+    from w2vla_server import cli
+
+    enc = tmp_path / "encrypted.key"
+    subprocess.run(
+        ["openssl", "pkey", "-in", cert.key, "-aes256", "-passout", "pass:secret", "-out", str(enc)],
+        check=True,
+        capture_output=True,
+        timeout=60,
+    )
+    with pytest.raises(OSError, match="--tls-key: .* is encrypted; expected an unencrypted PEM key"):
+        TLSFiles(cert.cert, str(enc)).ssl_context()
+    argv = ["--ckpt", str(tmp_path / "no-such-checkpoint"), "--no-http", "--grpc-port", "0"]
+    assert cli.main(argv + ["--tls-cert", cert.cert, "--tls-key", str(tmp_path / "missing.key")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--tls-key: cannot read" in err[0]  # not the checkpoint's error: nothing was loaded
+
+
+def test_ray_refuses_tls_it_would_serve_in_clear(cert, capsys):
+    pytest.importorskip("ray")
+    from w2vla_server.args import build_parser, config_from_args
+    from w2vla_server.scale.ray_serve import serve_from_cli
+
+    args = build_parser().parse_args(["--ray", "--tls-cert", cert.cert, "--tls-key", cert.key])
+    assert serve_from_cli(args, config_from_args(args)) == 2
+    assert "--tls-cert/--tls-key are not supported with --ray" in capsys.readouterr().err

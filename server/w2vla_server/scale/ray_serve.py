@@ -988,6 +988,13 @@ def serve_from_cli(args: argparse.Namespace, cfg: ServerConfig) -> int:
     if cfg.http_port is None:
         print("w2vla-serve --ray: the Ray ingress needs HTTP (Ray's proxy); drop --no-http", file=sys.stderr)
         return 2
+    if cfg.tls_cert is not None:  # HTTP goes through Ray's proxy, which would serve it (and the token) in clear
+        print(
+            "w2vla-serve --ray: --tls-cert/--tls-key are not supported with --ray (Ray's HTTP proxy serves plain "
+            "HTTP); terminate TLS in front of the deployment (docs/deployment.md)",
+            file=sys.stderr,
+        )
+        return 2
     if getattr(args, "device", "auto") == "auto":  # resolved per replica, not on this (driver) machine
         cfg = replace(cfg, device="auto")
     dep = deploy(

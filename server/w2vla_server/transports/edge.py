@@ -242,8 +242,12 @@ class TLSFiles:
         ctx = ssl.create_default_context(ssl.Purpose.CLIENT_AUTH)
         ctx.minimum_version = ssl.TLSVersion.TLSv1_2
         self.read()  # a clear error for an unreadable file first
+
+        def no_passphrase() -> str:  # an encrypted key would otherwise prompt on the server's terminal
+            raise OSError(f"--tls-key: {self.key!r} is encrypted; expected an unencrypted PEM key")
+
         try:
-            ctx.load_cert_chain(self.cert, self.key)
+            ctx.load_cert_chain(self.cert, self.key, password=no_passphrase)
         except ssl.SSLError as e:
             raise OSError(
                 f"--tls-cert/--tls-key: {self.cert!r} and {self.key!r} are not a PEM certificate and its key ({e})"
