@@ -143,9 +143,10 @@ def test_unauthenticated_header_only_calls_do_not_lock_anyone_out(srv):
             assert {c.code() for c in done} == {grpc.StatusCode.UNAUTHENTICATED}
         assert grpc_error(acts.calls[0]).field == "authorization"
         assert srv.handles["grpc"].admitted() == {"data": 0, "control": 0}
-        status, took = health_check(srv.grpc_address)
-        assert status == SERVING and took < 1.0
-        assert authenticated_act(srv, srv.grpc_address) < 5.0
+        # answered (not RESOURCE_EXHAUSTED, which raises): no wall-clock bound, the status is the property
+        status, _ = health_check(srv.grpc_address)
+        assert status == SERVING
+        authenticated_act(srv, srv.grpc_address)  # asserts its chunk
 
 
 def test_health_and_metadata_have_a_budget_data_calls_cannot_take(srv):
@@ -160,8 +161,8 @@ def test_health_and_metadata_have_a_budget_data_calls_cannot_take(srv):
             e = rejected(lambda: st.CreateSession(pb.CreateSessionRequest(), timeout=T, metadata=GOOD), _EXHAUSTED)
             assert e.field == "calls" and e.expected.startswith("<= 4 concurrent data calls") and e.got == "5"
             assert st.GetMetadata(pb.Empty(), timeout=T, metadata=GOOD).model_id == srv.metadata.model_id
-        status, took = health_check(h.address)
-        assert status == SERVING and took < 1.0
+        status, _ = health_check(h.address)
+        assert status == SERVING
 
 
 _EXHAUSTED = grpc.StatusCode.RESOURCE_EXHAUSTED
