@@ -90,8 +90,8 @@ def run(args: argparse.Namespace) -> dict:
             "--seed: seeds the in-process server; for a running one, start it with w2vla-serve --seed N and "
             "pass --session-prefix"
         )
-    if args.seed is not None and not cfg.session_prefix:
-        cfg = dataclasses.replace(cfg, session_prefix="w2vla-demo")
+    if args.seed is not None:
+        cfg = dataclasses.replace(cfg, session_prefix=cfg.session_prefix or "w2vla-demo", server_seed=args.seed)
     pr = None if args.quiet else (lambda s: print(s, flush=True))
     if args.server:
         with W2VLAClient(args.server, "grpc", timeout_s=30.0) as client:

@@ -232,6 +232,9 @@ class EvalConfig:
     # reset per episode. With a server started with --seed (noise from seed, session id and step) an episode's
     # replies are then the same in every run: with a fixed latency the whole evaluation repeats exactly.
     session_prefix: str = ""
+    # The seed of the server the run talks to, where the caller knows it (w2vla-demo --seed): recorded in the run line
+    # of `results`, so --resume refuses to continue a run made against another seed.
+    server_seed: int | None = None
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
@@ -580,6 +583,8 @@ def evaluate(
         run_id["rtc_mode"] = cfg.rtc_mode
     if cfg.session_prefix:
         run_id["session_prefix"] = cfg.session_prefix
+    if cfg.server_seed is not None:
+        run_id["server_seed"] = cfg.server_seed
     done, out = _open_results(cfg, run_id)
     video = VideoWriter(cfg.video, spec.fps, cfg.video_scale) if cfg.video else None
     results: list[EpisodeResult] = []

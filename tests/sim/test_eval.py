@@ -306,7 +306,7 @@ def test_demo_seed_is_refused_with_a_running_server(capsys):
 
 
 @needs_ckpt
-def test_demo_seed_seeds_its_server_and_names_each_episodes_session(capsys):
+def test_demo_seed_seeds_its_server_and_names_each_episodes_session(capsys, tmp_path):
     import torch
 
     from w2vla_sim import demo
@@ -319,6 +319,16 @@ def test_demo_seed_seeds_its_server_and_names_each_episodes_session(capsys):
         torch.set_num_threads(threads)
     doc = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert doc["server_seed"] == 4 and doc["session_prefix"] == "w2vla-demo" and doc["request_errors"] == 0
+    # the run line records the seed: resuming a seed-4 run with --seed 5 would mix two noise streams in one file
+    results = tmp_path / "r.jsonl"
+    try:
+        assert demo.main(argv + ["--results", str(results)]) == 0
+        assert json.loads(results.read_text().splitlines()[0])["run"]["server_seed"] == 4
+        capsys.readouterr()
+        assert demo.main([*argv[:1], "5", *argv[2:], "--results", str(results), "--resume"]) == 2
+    finally:
+        torch.set_num_threads(threads)
+    assert "server_seed" in capsys.readouterr().err
 
 
 def test_the_command_lines_re_plan_every_4_actions_by_default():
