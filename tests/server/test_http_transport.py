@@ -511,8 +511,19 @@ def test_stop_drains_in_flight_requests():
     assert out["r"].status_code == 200
 
 
-def test_large_json_bodies_decode_off_the_loop():
-    """A curl-style body with nested-list images (> JSON_OFFLOAD_BYTES) is decoded on a worker thread."""
+def test_large_json_bodies_decode_off_the_loop(monkeypatch):
+    """A curl-style body with nested-list images (> JSON_OFFLOAD_BYTES) is parsed by the worker process
+    (ParseWorkers.parse, spied on here), not on the event loop; the reply is the same as parsed in-process."""
+    from w2vla_server.transports.offload import ParseWorkers
+
+    offloaded: list[int] = []
+    parse = ParseWorkers.parse
+
+    async def spy(self, raw, *rest):
+        offloaded.append(len(raw))
+        return await parse(self, raw, *rest)
+
+    monkeypatch.setattr(ParseWorkers, "parse", spy)
     engine = FakeEngine(image_size=96)
     with serve_http(engine, "127.0.0.1", 0) as h, httpx.Client(base_url=h.url, trust_env=False, timeout=10) as c:
         sid = c.post("/v1/sessions").json()["session_id"]
@@ -521,6 +532,7 @@ def test_large_json_bodies_decode_off_the_loop():
         r = c.post(f"/v1/sessions/{sid}/act", content=body, headers={"content-type": "application/json"})
         assert r.status_code == 200, r.text
         np.testing.assert_allclose(r.json()["actions"][0][:2], [0.2, 0.4], rtol=1e-6)
+        assert offloaded == [len(body)]
         bad = body.replace('"state": [0.5,', '"state": [NaN,')
         r = c.post(f"/v1/sessions/{sid}/act", content=bad, headers={"content-type": "application/json"})
         assert r.status_code == 400 and r.json()["field"] == "state"
