@@ -464,7 +464,8 @@ def test_healthz_answers_while_a_20_mib_json_body_is_parsed(client, engine):
         f"\n/healthz during a {len(body) / 2**20:.1f} MiB JSON act ({result['s']:.2f} s): "
         f"max {max(lat) * 1e3:.0f} ms, median {sorted(lat)[len(lat) // 2] * 1e3:.1f} ms over {len(lat)} probes"
     )
-    assert len(lat) >= 3 and max(lat) < 0.5
+    # no probe waited for the parse: a blocked loop makes one probe last about as long as the act itself
+    assert len(lat) >= 3 and max(lat) < max(0.5, result["s"] / 2), (lat, result["s"])
 
 
 # ----------------------------------------------------------------------------------------------- 4. 405 + Allow

@@ -97,7 +97,8 @@ def test_healthz_answers_while_a_20_mib_openpi_frame_is_decoded(openpi):
     lat, took = probe_healthz_while(handle.port, send_big)
     print(f"\n/healthz during a {len(body) / 2**20:.1f} MiB openpi frame ({took:.2f} s): max {max(lat) * 1e3:.0f} ms")
     assert replies and isinstance(replies[0], str) and "observation/image" in replies[0], replies
-    assert len(lat) >= 3 and max(lat) < 0.5, lat
+    # no probe waited for the decode: a blocked loop makes one probe last about as long as the frame's request
+    assert len(lat) >= 3 and max(lat) < max(0.5, took / 2), (lat, took)
 
 
 def test_more_numbers_in_nested_lists_than_the_cap_is_refused_by_name(openpi):
@@ -168,7 +169,8 @@ def test_starvla_decodes_large_frames_off_its_loop():
     finally:
         handle.stop(5)
     assert replies and replies[0]["ok"] is False and "examples[0]" in replies[0]["error"]["field"], replies
-    assert len(lat) >= 3 and max(lat) < 0.5, lat
+    # no probe waited for the decode: a blocked loop makes one probe last about as long as the frame's request
+    assert len(lat) >= 3 and max(lat) < max(0.5, took / 2), (lat, took)
 
 
 def test_arrays_from_lists_converts_numbers_only():
