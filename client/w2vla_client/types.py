@@ -20,8 +20,9 @@ import numpy as np
 
 # The values of `RTCRequest.mode` the server accepts (the engine's dispatch is w2vla_core.action_head.rtc.MODES).
 RTC_MODES = ("vjp", "jacobian_free", "prefix", "off")
-# A session id: 1-64 letters, digits, '-' or '_' (the server refuses any other).
-SESSION_ID_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+# A session id: 1-64 letters, digits, '-' or '_' (the server refuses any other). \Z, not $: "$" also matches
+# before a trailing newline, so "abc\n" passed.
+SESSION_ID_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}\Z")
 
 
 @dataclass(frozen=True)

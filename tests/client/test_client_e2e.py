@@ -136,7 +136,7 @@ def test_reset_with_a_session_id_runs_the_next_episode_in_that_session(srv, tran
         assert c.step == 0 and c.session_id == ep_a and c.act(obs).start_step == 0
         # an id the server would refuse fails here, naming the rule, and the client keeps its session (before, the
         # reset took "has space" and every later act failed at the server until another reset)
-        for bad in ("", "has space", "x" * 65, "a/b"):
+        for bad in ("", "has space", "x" * 65, "a/b", "trailing-newline\n"):
             with pytest.raises(ValueError, match="session_id: expected 1-64 letters, digits"):
                 c.reset(session_id=bad)
         assert c.session_id == ep_a and c.act(obs).start_step == 1

@@ -186,3 +186,15 @@ def test_concurrent_sessions_and_racing_duplicates_are_safe():
     for th in threads:
         th.join()
     assert len(wins) == 1 and len(losses) == 7
+
+
+def test_a_session_id_with_a_trailing_newline_is_refused():
+    """The id rule was `^[A-Za-z0-9_-]{1,64}$`, and `$` also matches before a final newline: "abc\\n" was a valid id
+    (a different session from "abc", which a log line or a header cannot show apart)."""
+    from w2vla_client.errors import InvalidObservationError
+    from w2vla_server.engine.sessions import SessionStore
+
+    SessionStore.check_id("abc")
+    for bad in ("abc\n", "abc\r\n", "\nabc"):
+        with pytest.raises(InvalidObservationError, match="session_id: expected 1-64 letters"):
+            SessionStore.check_id(bad)
