@@ -87,6 +87,11 @@ def rate_dims(action_names: Sequence[str]) -> list[int]:
     return [i for i, n in enumerate(action_names) if n.lower() in RATE_NAMES or n.lower().startswith("delta_")]
 
 
+def translation_dims(action_names: Sequence[str]) -> list[int]:
+    """Indices of ``dx``, ``dy``, ``dz`` (the dimensions ``w2vla-sim record --exec-noise`` perturbs)."""
+    return [i for i, n in enumerate(action_names) if n.lower() in TRANSLATION_NAMES]
+
+
 class SimEnv(abc.ABC):
     """A simulator adapter (see the module docstring for the observation and step contract)."""
 

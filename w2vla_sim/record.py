@@ -51,7 +51,7 @@ from typing import Any
 
 import numpy as np
 
-from w2vla_sim.base import TRANSLATION_NAMES, EnvSpec, Expert, SimEnv, rate_dims
+from w2vla_sim.base import EnvSpec, Expert, SimEnv, rate_dims, translation_dims
 from w2vla_sim.layouts import LayoutRefused, layout_seeds, write_layouts
 
 log = logging.getLogger(__name__)
@@ -102,11 +102,6 @@ class Perturbation:
                 f"exec_noise: {spec.name} has no dx, dy, dz action dimensions to perturb "
                 f"(its actions: {', '.join(spec.action_names)}), got {self.noise_std:g}"
             )
-
-
-def translation_dims(action_names: Sequence[str]) -> list[int]:
-    """Indices of ``dx``, ``dy``, ``dz``: the dimensions ``--exec-noise`` perturbs."""
-    return [i for i, n in enumerate(action_names) if n.lower() in TRANSLATION_NAMES]
 
 
 NO_PERTURBATION = Perturbation()

@@ -10,10 +10,8 @@ import threading
 
 from w2vla_server.args import build_parser, config_from_args
 from w2vla_server.launch import (
-    TransportError,
-    check_tls,
-    dependency_error,
     load_model_from_args,
+    preflight_error,
     random_weights_refusal,
     start_transports_or_report,
     stop_transports,
@@ -36,15 +34,9 @@ def main(argv: list[str] | None = None) -> int:
     if not cfg.enabled_transports():
         print("w2vla-serve: every transport is switched off; nothing to serve", file=sys.stderr)
         return 2
-    for name in cfg.enabled_transports():  # before the model loads: a missing extra costs no waiting
-        err = dependency_error(name)
-        if err:
-            print(f"w2vla-serve: {err}", file=sys.stderr)
-            return 2
-    try:
-        check_tls(cfg)  # before the model loads: a mistyped --tls-key costs no waiting
-    except TransportError as e:
-        print(f"w2vla-serve: {e}", file=sys.stderr)
+    err = preflight_error(cfg)  # before the model loads: a missing extra or a mistyped --tls-key costs no waiting
+    if err:
+        print(f"w2vla-serve: {err}", file=sys.stderr)
         return 2
     if not args.no_malloc_tuning:
         from w2vla_client.tuning import tune_malloc

@@ -192,6 +192,20 @@ def check_tls(cfg: ServerConfig) -> None:
             raise TransportError(str(e)) from None
 
 
+def preflight_error(cfg: ServerConfig) -> str | None:
+    """What stops `cfg`'s transports before any weights are read (a missing package, bad TLS files), as one line,
+    or None: the entry points check it before loading the model."""
+    for name in cfg.enabled_transports():
+        err = dependency_error(name)
+        if err:
+            return err
+    try:
+        check_tls(cfg)
+    except TransportError as e:
+        return str(e)
+    return None
+
+
 def start_transports(engine: EngineAPI, cfg: ServerConfig) -> dict[str, Any]:
     """Start every transport `cfg` switches on; returns name -> handle (each has `.port` and `.stop(timeout_s)`).
 

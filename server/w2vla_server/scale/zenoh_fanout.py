@@ -219,10 +219,8 @@ def _cmd_serve(a: argparse.Namespace, rest: list[str]) -> int:
     from w2vla_server.args import build_parser, config_from_args
     from w2vla_server.engine import Engine
     from w2vla_server.launch import (
-        TransportError,
-        check_tls,
-        dependency_error,
         load_model_from_args,
+        preflight_error,
         start_transports_or_report,
         stop_transports,
     )
@@ -245,14 +243,9 @@ def _cmd_serve(a: argparse.Namespace, rest: list[str]) -> int:
         zenoh_connect=tuple(a.router) + cfg.zenoh_connect,
         zenoh_listen=cfg.zenoh_listen or ("tcp/127.0.0.1:0",),
     )
-    errs = [e for e in map(dependency_error, cfg.enabled_transports()) if e]
-    if errs:
-        print(f"zenoh_fanout serve: {errs[0]}", file=sys.stderr)
-        return 2
-    try:
-        check_tls(cfg)
-    except TransportError as e:
-        print(f"zenoh_fanout serve: {e}", file=sys.stderr)
+    err = preflight_error(cfg)
+    if err:
+        print(f"zenoh_fanout serve: {err}", file=sys.stderr)
         return 2
     if not sa.no_malloc_tuning:
         from w2vla_client.tuning import tune_malloc
