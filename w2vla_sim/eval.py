@@ -285,6 +285,11 @@ class EpisodeResult:
     # env steps whose frame was not sent (history_pace "playback" while slowed down)
     frames_skipped: int = 0
     frames_sent: int = -1  # observations the session accepted (the client's step counter at the end)
+    # Times the server expected another step than the client sent and the client resynchronized (after a lost reply,
+    # or because another client sends to the same session id: two runs with one --session-prefix on one server), and
+    # times the session was gone and the client re-created it (a server restart, TTL, or another client closed it).
+    step_resyncs: int = 0
+    sessions_recreated: int = 0
 
     def line(self, n: int, successes: int) -> str:
         tag = "success" if self.success else "FAIL   "
@@ -463,6 +468,7 @@ def run_episode(
         clock=clock,
     )
     ctrl.reset()  # the client's session starts over: step 0, empty wrist history
+    resyncs0, recreated0 = int(getattr(client, "step_resyncs", 0)), int(getattr(client, "sessions_recreated", 0))
     sd = int(md.state_dim)
     obs = _for_model(env.reset(seed), sd)
     feeder.publish(0, obs)
@@ -526,6 +532,8 @@ def run_episode(
             observe_only=observe_only,
             frames_skipped=skipped,
             frames_sent=int(getattr(client, "step", -1)),
+            step_resyncs=int(getattr(client, "step_resyncs", 0)) - resyncs0,
+            sessions_recreated=int(getattr(client, "sessions_recreated", 0)) - recreated0,
         ),
         policy.wall_latencies,
         policy.server_ms,
@@ -600,7 +608,7 @@ def evaluate(
                 f"{'measured' if cfg.latency_s is None else f'{cfg.latency_s * 1e3:g} ms fixed'}; "
                 f"warm round trip {est * 1e3:.1f} ms" + (f"; {len(done)} episodes from {cfg.results}" if done else "")
             )
-        successes = 0
+        successes, warned_resync = 0, False
         for i, seed in enumerate(seeds):
             if seed in done:
                 res, lats, srv = done[seed]
@@ -613,6 +621,9 @@ def evaluate(
                     out.write(json.dumps(rec) + "\n")
                     out.flush()
             results.append(res)
+            if (res.step_resyncs or res.sessions_recreated) and not warned_resync:  # on stderr, --quiet too: the figures may be mixed
+                warned_resync = True
+                log.warning("%s", shared_session_warning(cfg, res))
             wall_lat += lats[1:]  # the first request of each episode is waited for at rest; kept out of the rate
             server_ms += srv[1:]
             successes += res.success
@@ -658,6 +669,8 @@ def evaluate(
         "min_speed_played": _r(min((r.min_speed_played for r in results), default=1.0), 3),
         "min_speed": cfg.min_speed,
         "request_errors": sum(r.request_errors for r in results),
+        "step_resyncs": sum(r.step_resyncs for r in results),
+        "sessions_recreated": sum(r.sessions_recreated for r in results),
         "control_hz": spec.fps,
         "action_horizon": md.action_horizon,
         "blend": cfg.blend if cfg.blend != "rtc" else f"rtc ({cfg.rtc_mode})",
@@ -677,6 +690,22 @@ def evaluate(
         "episodes_resumed": sum(1 for sd in seeds if sd in done),
     }
     return summary
+
+
+def shared_session_warning(cfg: EvalConfig, res: EpisodeResult) -> str:
+    """The line logged the first time an episode's session changed under the run."""
+    where = f"session {cfg.session_for(res.seed)!r}" if cfg.session_prefix else "its session"
+    cause = (
+        "another client uses the same id: two runs with one --session-prefix on one server share every layout's "
+        "session and mix their wrist histories; give each run its own prefix"
+        if cfg.session_prefix
+        else "a reply lost to a deadline, or a server restart"
+    )
+    return (
+        f"layout {res.seed}: {where} changed under this run: the client resynchronized its step "
+        f"{res.step_resyncs} time(s) and re-created the session {res.sessions_recreated} time(s); likely cause: "
+        f"{cause} (step_resyncs and sessions_recreated in the summary and --results)"
+    )
 
 
 def _open_results(
@@ -880,7 +909,8 @@ def add_eval_arguments(p: argparse.ArgumentParser, episodes: int = 10) -> None:
         metavar="PREFIX",
         help="run each episode in its own session PREFIX-<layout>: against a server started with --seed, every "
         "episode's replies repeat from run to run. Two runs at once on one server need different prefixes (the same "
-        "id is one session: they would share its history). Default: one server-assigned session, reset per episode",
+        "id is one session: they would share its history; a run whose session changes under it warns and counts it, "
+        "step_resyncs and sessions_recreated). Default: one server-assigned session, reset per episode",
     )
     p.add_argument("--quiet", action="store_true", help="only the final JSON line")
 

@@ -254,6 +254,7 @@ def test_a_seeded_server_and_per_layout_sessions_repeat_an_episode_exactly():
                     client.connect()
                     res, _, _ = ev.run_episode(env, client, seed=3, cfg=cfg)
                     assert res.request_errors == 0 and (not prefix or client.session_id == f"{prefix}-3")
+                    assert res.step_resyncs == 0  # nobody else sent to the session
                 played[run] = np.stack(env.actions)
     finally:
         env.close()
@@ -262,6 +263,76 @@ def test_a_seeded_server_and_per_layout_sessions_repeat_an_episode_exactly():
     np.testing.assert_array_equal(played["again"], played["first"])
     assert not np.allclose(played["other"], played["first"], atol=1e-4)
     assert not np.allclose(played["unnamed again"], played["unnamed"], atol=1e-4)  # what reruns did before
+
+
+class _IntrudingEnv(_RecordingEnv):
+    """At env step 10 of the scored episode another client starts the same layout's session, as a second run with
+    the same --session-prefix on the same server does: it re-creates the session (a reset) and sends step 0; with
+    `leave`, it then moves to its next layout, which closes this one."""
+
+    def __init__(self, env, address, cfg, leave):
+        super().__init__(env)
+        self.address, self.cfg, self.leave = address, cfg, leave
+        self.seed, self.n, self.last, self.other = None, 0, None, None
+
+    def reset(self, seed=None):
+        self.seed, self.n = seed, 0
+        self.last = self.env.reset(seed)
+        return self.last
+
+    def step(self, action):
+        from w2vla_client import W2VLAClient
+
+        self.n += 1
+        if self.seed != 999 and self.n == 10:  # 999: warm_up's throw-away layout
+            self.other = W2VLAClient(self.address, timeout_s=30.0, session_id=self.cfg.session_for(self.seed))
+            self.other.connect()
+            self.other.act(ev._observation(self.last, self.env.spec.prompt))
+            if self.leave:
+                self.other.reset(session_id=self.cfg.session_for(self.seed + 1))
+        out = super().step(action)
+        self.last = out[0]
+        return out
+
+    def close(self):
+        if self.other is not None:
+            self.other.close()
+        self.env.close()
+
+
+@needs_ckpt
+@pytest.mark.parametrize("leave", [False, True], ids=["shares", "shares-then-closes"])
+def test_a_session_another_client_uses_is_reported_not_silently_mixed(caplog, leave):
+    """Two runs with one --session-prefix on one server share every layout's session: each one's steps moved the
+    other's (the client resynchronized) or one closed it (the client re-created it), silently, and both runs'
+    figures came from mixed wrist histories. The episode now counts both (summary and --results) and the run warns
+    once, naming the likely cause."""
+    import logging
+
+    import torch
+
+    from w2vla_client import W2VLAClient
+    from w2vla_server.testing import start_server
+    from w2vla_sim.envs import make_env
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    cfg = ev.EvalConfig(episodes=1, max_steps=30, latency_s=0.02, session_prefix="shared")
+    try:
+        with start_server(ckpt=ASSET, transports=("grpc",)) as srv:
+            env = _IntrudingEnv(make_env(ev.DEFAULT_ENV, size=64, max_episode_steps=30), srv.grpc_address, cfg, leave)
+            try:
+                with W2VLAClient(srv.grpc_address, timeout_s=30.0) as client, caplog.at_level(logging.WARNING):
+                    client.connect()
+                    summary = ev.evaluate(client, cfg, print_fn=None, env=env)
+            finally:
+                env.close()
+    finally:
+        torch.set_num_threads(threads)
+    assert env.other is not None  # the intrusion happened mid-episode
+    assert (summary["sessions_recreated"] >= 1) if leave else (summary["step_resyncs"] >= 1)
+    warned = [r.getMessage() for r in caplog.records if "changed under this run" in r.getMessage()]
+    assert len(warned) == 1 and f"session 'shared-{env.seed}'" in warned[0] and "--session-prefix" in warned[0]
 
 
 def test_session_prefix_is_checked_and_names_the_run():
