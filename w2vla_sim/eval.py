@@ -621,7 +621,8 @@ def evaluate(
                     out.write(json.dumps(rec) + "\n")
                     out.flush()
             results.append(res)
-            if (res.step_resyncs or res.sessions_recreated) and not warned_resync:  # on stderr, --quiet too: the figures may be mixed
+            # logged (stderr, --quiet too): the run's figures may come from mixed wrist histories
+            if (res.step_resyncs or res.sessions_recreated) and not warned_resync:
                 warned_resync = True
                 log.warning("%s", shared_session_warning(cfg, res))
             wall_lat += lats[1:]  # the first request of each episode is waited for at rest; kept out of the rate
