@@ -319,6 +319,8 @@ def test_auth_ttl_and_session_cap():
         max_sessions_per_client=3,  # the global cap, not the per-client quota, is under test
         max_wait_ms=0,
     ) as s:
+        now = [time.monotonic()]  # the store's clock, moved by hand: a stall of the machine cannot expire a session
+        s.engine.sessions._clock = lambda: now[0]
         ch = s.grpc_channel()
         st = rpc.PolicyServiceStub(ch)
         md = s.metadata
@@ -343,8 +345,10 @@ def test_auth_ttl_and_session_cap():
         )
         assert e.code == "RESOURCE_EXHAUSTED" and e.expected == "<= 2 live sessions"
         assert act(st, make_observation(md, a, 0), metadata=good).start_step == 0
-        time.sleep(0.8)
-        e = rejected(lambda: act(st, make_observation(md, a, 1), metadata=good), grpc.StatusCode.NOT_FOUND)
+        now[0] += 0.59
+        assert act(st, make_observation(md, a, 1), metadata=good).start_step == 1  # idle less than the TTL: kept
+        now[0] += 0.61
+        e = rejected(lambda: act(st, make_observation(md, a, 2), metadata=good), grpc.StatusCode.NOT_FOUND)
         assert "expired" in e.message
         assert st.CreateSession(pb.CreateSessionRequest(), timeout=T, metadata=good).session_id  # room again
         assert 'w2vla_errors_total{code="UNAUTHENTICATED"} 3' in s.engine.metrics_text()

@@ -489,7 +489,8 @@ def test_listening_socket_avoids_the_nodelay_pitfall():
                 t = time.perf_counter()
                 assert act_pb(c, sid, make_obs(engine, sid, step)).status_code == 200
                 times.append(time.perf_counter() - t)
-    assert sorted(times)[len(times) // 2] < 0.030  # the pitfall costs >= 40 ms on every request
+    # the pitfall costs >= 40 ms on every request, so even the fastest one shows it; load only slows some of them
+    assert min(times) < 0.030, sorted(times)
 
 
 def test_stop_drains_in_flight_requests():
