@@ -68,6 +68,14 @@ def build_parser() -> argparse.ArgumentParser:
         "threads than free cores stall OpenMP and multiply the latency; 0 = torch's default)",
     )
     p.add_argument(
+        "--nice",
+        type=int,
+        default=None,
+        metavar="N",
+        help="run the demo (its in-process server and the control loop) at nice N (-20..19; negative raises its "
+        "CPU priority above other processes and needs root or CAP_SYS_NICE; default: leave it)",
+    )
+    p.add_argument(
         "--seed",
         type=int,
         default=None,
@@ -90,6 +98,13 @@ def run(args: argparse.Namespace) -> dict:
             "--seed: seeds the in-process server; for a running one, start it with w2vla-serve --seed N and "
             "pass --session-prefix"
         )
+    if args.nice is not None:  # before the server's and the controller's threads start: they inherit it
+        from w2vla_client.tuning import set_nice
+
+        try:
+            set_nice(args.nice)
+        except (ValueError, PermissionError) as e:
+            raise ValueError(f"--{e}") from None
     if args.seed is not None:
         cfg = dataclasses.replace(cfg, session_prefix=cfg.session_prefix or "w2vla-demo", server_seed=args.seed)
     pr = None if args.quiet else (lambda s: print(s, flush=True))
@@ -119,6 +134,7 @@ def run(args: argparse.Namespace) -> dict:
     summary["server"] = "in-process w2vla_server (gRPC, 127.0.0.1)"
     summary["server_threads"] = torch.get_num_threads()
     summary["server_seed"] = args.seed
+    summary["nice"] = os.getpriority(os.PRIO_PROCESS, 0)
     summary["session_prefix"] = cfg.session_prefix or None
     return summary
 

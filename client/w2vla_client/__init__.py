@@ -37,6 +37,7 @@ _EXPORTS = {
     "DeadlineExceededError": "w2vla_client.errors",
     "InferenceError": "w2vla_client.errors",
     "tune_malloc": "w2vla_client.tuning",
+    "set_nice": "w2vla_client.tuning",
 }
 
 __all__ = [
@@ -60,6 +61,7 @@ __all__ = [
     "W2VLAClient",
     "W2VLAError",
     "__version__",
+    "set_nice",
     "tune_malloc",
 ]
 assert set(__all__) == set(_EXPORTS) | {"__version__"}
@@ -78,7 +80,7 @@ if TYPE_CHECKING:  # pragma: no cover
         StepOrderError,
         W2VLAError,
     )
-    from w2vla_client.tuning import tune_malloc
+    from w2vla_client.tuning import set_nice, tune_malloc
     from w2vla_client.types import ActionChunk, Metadata, Observation, RTCRequest, Session, StageTimings
 
 

@@ -1,4 +1,4 @@
-"""Process tuning for the per-step hot path: glibc malloc thresholds for image-sized buffers.
+"""Process tuning for the per-step hot path: glibc malloc thresholds for image-sized buffers, CPU priority.
 
     >>> from w2vla_client import tune_malloc
     >>> tune_malloc()          # doctest: +SKIP
@@ -16,6 +16,13 @@ benchmark without these settings, for comparison.
 script nor the server's has to export them. The cost is that freed heap goes back to the OS less eagerly (up to
 256 MiB may stay mapped). It does nothing off glibc (macOS, musl) and leaves alone a threshold the environment
 already sets. `w2vla-serve` calls it at start-up (`--no-malloc-tuning` to skip); a robot process calls it once.
+
+`set_nice(n)` gives every thread of the process the nice value `n` (-20 highest priority .. 19 lowest), as a robot's
+real-time stack runs its control and inference processes above the rest of the machine: under Linux's scheduler a
+thread at nice -10 weighs about 9 times one at 0, so busy neighbours at normal priority barely slow it. Linux keeps
+the nice value per thread (setpriority(2), NOTES): it is set on each existing thread, and threads started later
+inherit it. A negative value needs root or CAP_SYS_NICE; without them it raises PermissionError naming what is
+missing. `w2vla-serve --nice N` and `w2vla-demo --nice N` call it before the model loads.
 """
 
 from __future__ import annotations
@@ -68,3 +75,31 @@ def tune_malloc(
         else:
             out[name] = int(value)
     return out
+
+
+NICE_MIN, NICE_MAX = -20, 19
+
+
+def set_nice(n: int) -> int:
+    """Set nice value `n` on every thread of this process (Linux; elsewhere the process's). Returns `n`.
+
+    Raises ValueError outside -20..19 and PermissionError when the process may not raise its priority."""
+    if isinstance(n, bool) or not isinstance(n, int) or not NICE_MIN <= n <= NICE_MAX:
+        raise ValueError(f"nice: expected an integer in {NICE_MIN}..{NICE_MAX}, got {n!r}")
+    tids = [0]
+    if sys.platform.startswith("linux"):
+        try:
+            tids = [int(t) for t in os.listdir("/proc/self/task")]
+        except OSError:
+            tids = [0]
+    for tid in tids:
+        try:
+            os.setpriority(os.PRIO_PROCESS, tid, n)
+        except ProcessLookupError:  # the thread ended meanwhile
+            continue
+        except PermissionError:
+            raise PermissionError(
+                f"nice: setting {n} needs root or the CAP_SYS_NICE capability (this process runs at nice "
+                f"{os.getpriority(os.PRIO_PROCESS, 0)}); run as root, grant the capability, or raise RLIMIT_NICE"
+            ) from None
+    return n

@@ -298,6 +298,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="--ray: a lost session answers NOT_FOUND instead of restarting it (session_recreated)",
     )
     ap.add_argument(
+        "--nice",
+        type=int,
+        default=None,
+        metavar="N",
+        help="run every thread of the server at nice N (-20..19; negative raises its CPU priority above other "
+        "processes and needs root or CAP_SYS_NICE), as a robot's real-time stack does (default: leave it)",
+    )
+    ap.add_argument(
         "--no-malloc-tuning",
         action="store_true",
         help="keep glibc's malloc thresholds (default: raise them, w2vla_client.tuning)",

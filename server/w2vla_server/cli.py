@@ -38,6 +38,15 @@ def main(argv: list[str] | None = None) -> int:
     if err:
         print(f"w2vla-serve: {err}", file=sys.stderr)
         return 2
+    if args.nice is not None:  # before any thread starts (torch's, the transports'): they inherit it
+        from w2vla_client.tuning import set_nice
+
+        try:
+            set_nice(args.nice)
+        except (ValueError, PermissionError) as e:
+            print(f"w2vla-serve: --{e}", file=sys.stderr)
+            return 2
+        log.info("running at nice %d", args.nice)
     if not args.no_malloc_tuning:
         from w2vla_client.tuning import tune_malloc
 

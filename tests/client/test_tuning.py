@@ -66,3 +66,56 @@ def test_tune_malloc_is_exported_lazily_and_the_client_stays_thin():
         "assert 'torch' not in sys.modules"
     )
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
+
+
+# ----------------------------------------------------------------------------------------------- set_nice
+NICE_PROBE = r"""
+import json, os, sys, threading
+from w2vla_client import set_nice
+
+def nice_of(tid):  # /proc/<pid>/task/<tid>/stat: field 19 is the nice value (after the parenthesised name)
+    with open(f"/proc/self/task/{tid}/stat") as f:
+        return int(f.read().rsplit(")", 1)[1].split()[16])
+
+stop = threading.Event()
+early = threading.Thread(target=stop.wait, daemon=True)
+early.start()  # a thread that exists before: Linux keeps the nice value per thread
+if sys.argv[1] == "drop":
+    os.setuid(65534)  # nobody: no CAP_SYS_NICE
+try:
+    set_nice(int(sys.argv[2]))
+except PermissionError as e:
+    print(json.dumps({"error": str(e)}))
+    sys.exit(0)
+late = []
+t = threading.Thread(target=lambda: late.append(nice_of(threading.get_native_id())))
+t.start(); t.join()
+print(json.dumps({"early": nice_of(early.native_id), "main": nice_of(threading.get_native_id()), "late": late[0]}))
+"""
+
+
+def _nice_probe(*args: str) -> dict:
+    out = subprocess.run([sys.executable, "-c", NICE_PROBE, *args], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def test_set_nice_reaches_threads_started_before_and_after():
+    """os.setpriority(PRIO_PROCESS, 0, n) changes only the calling thread on Linux: a thread started before it (a
+    transport's, torch's) kept its priority. set_nice sets every thread's; later ones inherit."""
+    n = max(os.getpriority(os.PRIO_PROCESS, 0), 0) + 3  # lowering the priority needs no privilege
+    assert _nice_probe("keep", str(n)) == {"early": n, "main": n, "late": n}
+
+
+@pytest.mark.skipif(not hasattr(os, "geteuid") or os.geteuid() != 0, reason="dropping privileges needs root")
+def test_set_nice_without_the_privilege_says_what_is_missing():
+    r = _nice_probe("drop", "-5")
+    assert "needs root or the CAP_SYS_NICE capability" in r["error"] and "nice: setting -5" in r["error"]
+
+
+def test_set_nice_refuses_a_value_out_of_range():
+    from w2vla_client import set_nice
+
+    for bad in (-21, 20, 1.5, True):
+        with pytest.raises(ValueError, match=r"nice: expected an integer in -20..19"):
+            set_nice(bad)

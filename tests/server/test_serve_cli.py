@@ -351,3 +351,10 @@ def test_device_cuda_on_a_torch_without_cuda_is_one_line(capsys):
     assert cli.main(["--device", "cuda", "--no-http", "--grpc-port", "0", "--no-warmup"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--device" in err[0] and "'cuda'" in err[0] and "--device cpu" in err[0], err
+
+
+def test_nice_out_of_range_is_one_line_before_the_model_loads(capsys, monkeypatch):
+    monkeypatch.setattr(cli, "load_model_from_args", lambda *a: pytest.fail("the model loaded"))
+    assert cli.main(["--nice", "20", "--no-http", "--grpc-port", "0"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["w2vla-serve: --nice: expected an integer in -20..19, got 20"], err

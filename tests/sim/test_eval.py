@@ -369,6 +369,13 @@ def test_mt10_checks_every_tasks_session_prefix_before_the_first_task(tmp_path):
     assert not (tmp_path / "out").exists()
 
 
+def test_demo_nice_out_of_range_is_one_line(capsys):
+    from w2vla_sim import demo
+
+    assert demo.main(["--nice", "-21", "--episodes", "1", "--quiet"]) == 2
+    assert capsys.readouterr().err.strip() == "w2vla-demo: --nice: expected an integer in -20..19, got -21"
+
+
 def test_demo_seed_is_refused_with_a_running_server(capsys):
     from w2vla_sim import demo
 
