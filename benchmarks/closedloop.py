@@ -3,6 +3,7 @@
     python benchmarks/closedloop.py                                   # 30 layouts (100-129), quiet then 4 hogs
     python benchmarks/closedloop.py --episodes 100 --hogs 4 --order hog,quiet
     python benchmarks/closedloop.py --ckpt runs/pp --episodes 50 -- --blend rtc   # after --: w2vla-demo flags
+    python benchmarks/closedloop.py -- --nice -10                     # the demo above the hogs' priority (root)
 
 What it measures: `python -m w2vla_sim.demo` (the in-process gRPC server and the client's RealtimeController on
 Meta-World, the world charged the *measured* round trip of every chunk, so a slow server costs success) twice on the
@@ -104,6 +105,7 @@ def row(name: str, s: dict, load: float) -> dict:
         "stale_chunks": s["stale_chunks"],
         "slowed_ticks": s["slowed_ticks"],
         "load_avg_1m": round(load, 2),
+        "nice": s.get("nice"),  # the demo's (w2vla-demo --nice; the hogs run at 0)
         "wall_s": s["wall_s"],
     }
 

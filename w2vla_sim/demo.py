@@ -72,8 +72,9 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         default=None,
         metavar="N",
-        help="run the demo (its in-process server and the control loop) at nice N (-20..19; negative raises its "
-        "CPU priority above other processes and needs root or CAP_SYS_NICE; default: leave it)",
+        help="run the demo (its in-process server and the control loop; with --server the control loop only) at "
+        "nice N (-20..19; negative raises its CPU priority above other processes and needs root, CAP_SYS_NICE or "
+        "a raised RLIMIT_NICE; default: leave it)",
     )
     p.add_argument(
         "--seed",
@@ -103,7 +104,7 @@ def run(args: argparse.Namespace) -> dict:
 
         try:
             set_nice(args.nice)
-        except (ValueError, PermissionError) as e:
+        except (ValueError, OSError) as e:  # PermissionError is an OSError
             raise ValueError(f"--{e}") from None
     if args.seed is not None:
         cfg = dataclasses.replace(cfg, session_prefix=cfg.session_prefix or "w2vla-demo", server_seed=args.seed)
@@ -111,7 +112,9 @@ def run(args: argparse.Namespace) -> dict:
     if args.server:
         with W2VLAClient(args.server, "grpc", timeout_s=30.0) as client:
             client.connect()
-            return evaluate(client, cfg, print_fn=pr)
+            summary = evaluate(client, cfg, print_fn=pr)
+        summary["nice"] = os.getpriority(os.PRIO_PROCESS, 0)  # of the control loop; the server has its own
+        return summary
     import torch
 
     from w2vla_server.testing import start_server

@@ -624,7 +624,9 @@ def evaluate(
             # logged (stderr, --quiet too): the run's figures may come from mixed wrist histories
             if (res.step_resyncs or res.sessions_recreated) and not warned_resync:
                 warned_resync = True
-                log.warning("%s", shared_session_warning(cfg, res))
+                log.warning(
+                    "%s%s", shared_session_warning(cfg, res), " (an episode from --results)" if seed in done else ""
+                )
             wall_lat += lats[1:]  # the first request of each episode is waited for at rest; kept out of the rate
             server_ms += srv[1:]
             successes += res.success
@@ -696,12 +698,12 @@ def evaluate(
 def shared_session_warning(cfg: EvalConfig, res: EpisodeResult) -> str:
     """The line logged the first time an episode's session changed under the run."""
     where = f"session {cfg.session_for(res.seed)!r}" if cfg.session_prefix else "its session"
-    cause = (
-        "another client uses the same id: two runs with one --session-prefix on one server share every layout's "
-        "session and mix their wrist histories; give each run its own prefix"
-        if cfg.session_prefix
-        else "a reply lost to a deadline, or a server restart"
-    )
+    cause = "a reply lost to a deadline, the session's TTL, or a server restart"
+    if cfg.session_prefix:
+        cause = (
+            "another client uses the same id (two runs with one --session-prefix on one server share every layout's "
+            f"session and mix their wrist histories: give each run its own prefix), or {cause}"
+        )
     return (
         f"layout {res.seed}: {where} changed under this run: the client resynchronized its step "
         f"{res.step_resyncs} time(s) and re-created the session {res.sessions_recreated} time(s); likely cause: "

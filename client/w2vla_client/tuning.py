@@ -31,7 +31,7 @@ import ctypes
 import ctypes.util
 import os
 import sys
-from typing import Dict, Optional, Union
+from typing import Dict, List, Optional, Set, Union
 
 # mallopt(3) parameter numbers (glibc malloc.h).
 M_TRIM_THRESHOLD = -1
@@ -80,26 +80,41 @@ def tune_malloc(
 NICE_MIN, NICE_MAX = -20, 19
 
 
+def _thread_ids() -> List[int]:
+    """This process's thread ids (Linux: /proc/self/task); [0] (the calling thread) where that is not readable."""
+    if sys.platform.startswith("linux"):
+        try:
+            return sorted(int(t) for t in os.listdir("/proc/self/task"))
+        except OSError:
+            pass
+    return [0]
+
+
 def set_nice(n: int) -> int:
     """Set nice value `n` on every thread of this process (Linux; elsewhere the process's). Returns `n`.
 
-    Raises ValueError outside -20..19 and PermissionError when the process may not raise its priority."""
+    Raises ValueError outside -20..19, PermissionError when the process may not raise its priority, and OSError
+    on a platform without setpriority(2) (Windows)."""
     if isinstance(n, bool) or not isinstance(n, int) or not NICE_MIN <= n <= NICE_MAX:
         raise ValueError(f"nice: expected an integer in {NICE_MIN}..{NICE_MAX}, got {n!r}")
-    tids = [0]
-    if sys.platform.startswith("linux"):
-        try:
-            tids = [int(t) for t in os.listdir("/proc/self/task")]
-        except OSError:
-            tids = [0]
-    for tid in tids:
-        try:
-            os.setpriority(os.PRIO_PROCESS, tid, n)
-        except ProcessLookupError:  # the thread ended meanwhile
-            continue
-        except PermissionError:
-            raise PermissionError(
-                f"nice: setting {n} needs root or the CAP_SYS_NICE capability (this process runs at nice "
-                f"{os.getpriority(os.PRIO_PROCESS, 0)}); run as root, grant the capability, or raise RLIMIT_NICE"
-            ) from None
+    if not hasattr(os, "setpriority"):
+        raise OSError(f"nice: this platform ({sys.platform}) has no setpriority(2)")
+    done: Set[int] = set()
+    while True:  # a thread not yet reniced may start another one (which inherits its old value): look again
+        tids = _thread_ids()
+        todo = [t for t in tids if t not in done]
+        if not todo:
+            break
+        for tid in todo:
+            done.add(tid)
+            try:
+                os.setpriority(os.PRIO_PROCESS, tid, n)
+            except ProcessLookupError:  # the thread ended meanwhile
+                continue
+            except PermissionError:
+                raise PermissionError(
+                    f"nice: setting {n} needs root or the CAP_SYS_NICE capability (thread {tid or os.getpid()} runs "
+                    f"at nice {os.getpriority(os.PRIO_PROCESS, tid)}); run as root, grant the capability, or raise "
+                    "RLIMIT_NICE"
+                ) from None
     return n

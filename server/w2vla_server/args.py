@@ -303,7 +303,8 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         metavar="N",
         help="run every thread of the server at nice N (-20..19; negative raises its CPU priority above other "
-        "processes and needs root or CAP_SYS_NICE), as a robot's real-time stack does (default: leave it)",
+        "processes and needs root, CAP_SYS_NICE or a raised RLIMIT_NICE), as a robot's real-time stack does; with "
+        "--ray it reaches the replicas of a local Ray only, not those of --ray-address (default: leave it)",
     )
     ap.add_argument(
         "--no-malloc-tuning",

@@ -15,6 +15,7 @@ from w2vla_server.launch import (
     random_weights_refusal,
     start_transports_or_report,
     stop_transports,
+    tune_process,
 )
 
 log = logging.getLogger("w2vla_server")
@@ -38,19 +39,10 @@ def main(argv: list[str] | None = None) -> int:
     if err:
         print(f"w2vla-serve: {err}", file=sys.stderr)
         return 2
-    if args.nice is not None:  # before any thread starts (torch's, the transports'): they inherit it
-        from w2vla_client.tuning import set_nice
-
-        try:
-            set_nice(args.nice)
-        except (ValueError, PermissionError) as e:
-            print(f"w2vla-serve: --{e}", file=sys.stderr)
-            return 2
-        log.info("running at nice %d", args.nice)
-    if not args.no_malloc_tuning:
-        from w2vla_client.tuning import tune_malloc
-
-        log.debug("malloc tuning: %s", tune_malloc())
+    err = tune_process(args)  # before any thread starts (torch's, the transports'): they inherit the priority
+    if err:
+        print(f"w2vla-serve: {err}", file=sys.stderr)
+        return 2
     if args.ray:  # the replicas load the model: refuse random weights here (the other path: load_model_from_args)
         try:
             refusal = random_weights_refusal(args.ckpt, args.preset, args.allow_random_init)

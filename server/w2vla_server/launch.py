@@ -206,6 +206,23 @@ def preflight_error(cfg: ServerConfig) -> str | None:
     return None
 
 
+def tune_process(args: Any) -> str | None:
+    """The process settings of w2vla-serve's flags, applied before any thread starts (they inherit them): the CPU
+    priority (`--nice`, every thread) and glibc's malloc thresholds (unless `--no-malloc-tuning`). Returns what
+    stops the server, as one line, or None."""
+    from w2vla_client.tuning import set_nice, tune_malloc
+
+    if getattr(args, "nice", None) is not None:
+        try:
+            set_nice(args.nice)
+        except (ValueError, OSError) as e:  # PermissionError is an OSError
+            return f"--{e}"
+        log.info("running at nice %d", args.nice)
+    if not getattr(args, "no_malloc_tuning", False):
+        log.debug("malloc tuning: %s", tune_malloc())
+    return None
+
+
 def start_transports(engine: EngineAPI, cfg: ServerConfig) -> dict[str, Any]:
     """Start every transport `cfg` switches on; returns name -> handle (each has `.port` and `.stop(timeout_s)`).
 

@@ -103,7 +103,10 @@ def _nice_probe(*args: str) -> dict:
 def test_set_nice_reaches_threads_started_before_and_after():
     """os.setpriority(PRIO_PROCESS, 0, n) changes only the calling thread on Linux: a thread started before it (a
     transport's, torch's) kept its priority. set_nice sets every thread's; later ones inherit."""
-    n = max(os.getpriority(os.PRIO_PROCESS, 0), 0) + 3  # lowering the priority needs no privilege
+    cur = os.getpriority(os.PRIO_PROCESS, 0)
+    if cur >= 19:
+        pytest.skip("the test runs at nice 19 already: no lower priority to set")
+    n = min(max(cur, 0) + 3, 19)  # lowering the priority needs no privilege
     assert _nice_probe("keep", str(n)) == {"early": n, "main": n, "late": n}
 
 

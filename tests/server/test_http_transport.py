@@ -489,8 +489,9 @@ def test_listening_socket_avoids_the_nodelay_pitfall():
                 t = time.perf_counter()
                 assert act_pb(c, sid, make_obs(engine, sid, step)).status_code == 200
                 times.append(time.perf_counter() - t)
-    # the pitfall costs >= 40 ms on every request, so even the fastest one shows it; load only slows some of them
-    assert min(times) < 0.030, sorted(times)
+    # the pitfall costs >= 40 ms on every request after the first few (Linux ACKs a new connection's first segments
+    # at once), so the fastest of the later ones shows it; load only slows some of them
+    assert min(times[3:]) < 0.030, times
 
 
 def test_stop_drains_in_flight_requests():

@@ -358,3 +358,16 @@ def test_nice_out_of_range_is_one_line_before_the_model_loads(capsys, monkeypatc
     assert cli.main(["--nice", "20", "--no-http", "--grpc-port", "0"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err == ["w2vla-serve: --nice: expected an integer in -20..19, got 20"], err
+
+
+def test_zenoh_fanout_serve_applies_nice_too(capsys, monkeypatch):
+    """`zenoh_fanout serve` takes w2vla-serve's flags: --nice was parsed and ignored there."""
+    pytest.importorskip("zenoh")
+    from w2vla_server import launch
+    from w2vla_server.scale import zenoh_fanout
+
+    monkeypatch.setattr(launch, "load_model_from_args", lambda *a: pytest.fail("the model loaded"))
+    argv = ["serve", "--router", "tcp/127.0.0.1:1", "--name", "a", "--nice", "20", "--no-http", "--no-grpc"]
+    assert zenoh_fanout.main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["zenoh_fanout serve: --nice: expected an integer in -20..19, got 20"], err

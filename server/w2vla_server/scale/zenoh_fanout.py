@@ -223,6 +223,7 @@ def _cmd_serve(a: argparse.Namespace, rest: list[str]) -> int:
         preflight_error,
         start_transports_or_report,
         stop_transports,
+        tune_process,
     )
 
     sa = build_parser().parse_args(rest)
@@ -247,10 +248,10 @@ def _cmd_serve(a: argparse.Namespace, rest: list[str]) -> int:
     if err:
         print(f"zenoh_fanout serve: {err}", file=sys.stderr)
         return 2
-    if not sa.no_malloc_tuning:
-        from w2vla_client.tuning import tune_malloc
-
-        tune_malloc()
+    err = tune_process(sa)
+    if err:
+        print(f"zenoh_fanout serve: {err}", file=sys.stderr)
+        return 2
     try:
         model, source = load_model_from_args(sa, cfg)
         engine = Engine(model, cfg)
