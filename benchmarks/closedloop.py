@@ -106,6 +106,7 @@ def row(name: str, s: dict, load: float) -> dict:
         "slowed_ticks": s["slowed_ticks"],
         "load_avg_1m": round(load, 2),
         "nice": s.get("nice"),  # the demo's (w2vla-demo --nice; the hogs run at 0)
+        "autogroup_nice": s.get("autogroup_nice"),  # its session's group (each hog has a session of its own)
         "wall_s": s["wall_s"],
     }
 

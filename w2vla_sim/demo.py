@@ -91,6 +91,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> dict:
     from w2vla_client import W2VLAClient
+    from w2vla_client.tuning import autogroup_nice
     from w2vla_sim.eval import config_from_args, evaluate
 
     cfg = config_from_args(args)
@@ -114,6 +115,7 @@ def run(args: argparse.Namespace) -> dict:
             client.connect()
             summary = evaluate(client, cfg, print_fn=pr)
         summary["nice"] = os.getpriority(os.PRIO_PROCESS, 0)  # of the control loop; the server has its own
+        summary["autogroup_nice"] = autogroup_nice()
         return summary
     import torch
 
@@ -138,6 +140,7 @@ def run(args: argparse.Namespace) -> dict:
     summary["server_threads"] = torch.get_num_threads()
     summary["server_seed"] = args.seed
     summary["nice"] = os.getpriority(os.PRIO_PROCESS, 0)
+    summary["autogroup_nice"] = autogroup_nice()  # the session's scheduling group (None: no autogroup)
     summary["session_prefix"] = cfg.session_prefix or None
     return summary
 

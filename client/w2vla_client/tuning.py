@@ -21,7 +21,10 @@ already sets. `w2vla-serve` calls it at start-up (`--no-malloc-tuning` to skip);
 real-time stack runs its control and inference processes above the rest of the machine: under Linux's scheduler a
 thread at nice -10 weighs about 9 times one at 0, so busy neighbours at normal priority barely slow it. Linux keeps
 the nice value per thread (setpriority(2), NOTES): it is set on each existing thread, and threads started later
-inherit it. A negative value needs root or CAP_SYS_NICE; without them it raises PermissionError naming what is
+inherit it. Where the kernel groups processes by session (autogroup, sched(7)), CPU time is first shared between
+the groups and a thread's nice orders it only within its own: `set_nice` then also sets the group's nice
+(/proc/self/autogroup), which every process of the session shares (a terminal's, until it closes). A negative
+value needs root, CAP_SYS_NICE or a raised RLIMIT_NICE; without them it raises PermissionError naming what is
 missing. `w2vla-serve --nice N` and `w2vla-demo --nice N` call it before the model loads.
 """
 
@@ -117,4 +120,39 @@ def set_nice(n: int) -> int:
                     f"at nice {os.getpriority(os.PRIO_PROCESS, tid)}); run as root, grant the capability, or raise "
                     "RLIMIT_NICE"
                 ) from None
+    _set_autogroup_nice(n)
     return n
+
+
+def _set_autogroup_nice(n: int) -> None:
+    """Under Linux's autogroup scheduling (sched(7); /proc/sys/kernel/sched_autogroup_enabled = 1) the CPU is shared
+    first between sessions' groups, and a thread's nice value only orders it within its group: the group's own nice
+    (/proc/self/autogroup) is what weighs against other sessions' processes. It applies to the whole session."""
+    try:
+        with open("/proc/sys/kernel/sched_autogroup_enabled") as f:
+            if f.read().strip() != "1":
+                return
+    except OSError:
+        return  # not Linux, or a kernel without autogroup
+    try:
+        with open("/proc/self/autogroup", "w") as f:
+            f.write(str(n))
+    except PermissionError:
+        raise PermissionError(
+            f"nice: setting {n} on this session's scheduling group (/proc/self/autogroup) needs root or the "
+            "CAP_SYS_NICE capability; run as root, grant the capability, or raise RLIMIT_NICE"
+        ) from None
+    except OSError:
+        return  # no autogroup file in this container
+
+
+def autogroup_nice() -> Optional[int]:
+    """The nice value of this process's autogroup, or None where autogroup scheduling is off or absent."""
+    try:
+        with open("/proc/sys/kernel/sched_autogroup_enabled") as f:
+            if f.read().strip() != "1":
+                return None
+        with open("/proc/self/autogroup") as f:  # "/autogroup-148 nice 0"
+            return int(f.read().split()[-1])
+    except (OSError, ValueError, IndexError):
+        return None

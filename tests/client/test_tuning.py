@@ -90,12 +90,17 @@ except PermissionError as e:
 late = []
 t = threading.Thread(target=lambda: late.append(nice_of(threading.get_native_id())))
 t.start(); t.join()
-print(json.dumps({"early": nice_of(early.native_id), "main": nice_of(threading.get_native_id()), "late": late[0]}))
+from w2vla_client.tuning import autogroup_nice
+print(json.dumps({"early": nice_of(early.native_id), "main": nice_of(threading.get_native_id()), "late": late[0],
+                  "group": autogroup_nice()}))
 """
 
 
 def _nice_probe(*args: str) -> dict:
-    out = subprocess.run([sys.executable, "-c", NICE_PROBE, *args], capture_output=True, text=True, timeout=60)
+    # a session of its own: under autogroup scheduling set_nice sets the session's group, which must not be pytest's
+    out = subprocess.run(
+        [sys.executable, "-c", NICE_PROBE, *args], capture_output=True, text=True, timeout=60, start_new_session=True
+    )
     assert out.returncode == 0, out.stderr
     return json.loads(out.stdout.strip().splitlines()[-1])
 
@@ -107,7 +112,28 @@ def test_set_nice_reaches_threads_started_before_and_after():
     if cur >= 19:
         pytest.skip("the test runs at nice 19 already: no lower priority to set")
     n = min(max(cur, 0) + 3, 19)  # lowering the priority needs no privilege
-    assert _nice_probe("keep", str(n)) == {"early": n, "main": n, "late": n}
+    r = _nice_probe("keep", str(n))
+    assert (r["early"], r["main"], r["late"]) == (n, n, n)
+
+
+def _autogroup_on() -> bool:
+    try:
+        with open("/proc/sys/kernel/sched_autogroup_enabled") as f:
+            return f.read().strip() == "1" and os.path.exists("/proc/self/autogroup")
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not _autogroup_on(), reason="the kernel does not group processes by session (autogroup)")
+def test_set_nice_also_sets_the_sessions_autogroup():
+    """With autogroup scheduling the CPU is shared first between sessions: 4 busy loops, each in a session of its
+    own (benchmarks/closedloop.py's hogs), took 4/5 of the cores from a demo at nice -10, whose threads' nice only
+    ordered them inside its own group. set_nice now sets the group's nice too."""
+    cur = os.getpriority(os.PRIO_PROCESS, 0)
+    if cur >= 19:
+        pytest.skip("the test runs at nice 19 already")
+    n = min(max(cur, 0) + 3, 19)
+    assert _nice_probe("keep", str(n))["group"] == n
 
 
 @pytest.mark.skipif(not hasattr(os, "geteuid") or os.geteuid() != 0, reason="dropping privileges needs root")
