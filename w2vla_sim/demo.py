@@ -89,9 +89,17 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _with_priority(summary: dict) -> dict:
+    """`summary` with this process's nice and its session group's (None: no autogroup scheduling) added."""
+    from w2vla_client.tuning import autogroup_nice
+
+    summary["nice"] = os.getpriority(os.PRIO_PROCESS, 0)
+    summary["autogroup_nice"] = autogroup_nice()
+    return summary
+
+
 def run(args: argparse.Namespace) -> dict:
     from w2vla_client import W2VLAClient
-    from w2vla_client.tuning import autogroup_nice
     from w2vla_sim.eval import config_from_args, evaluate
 
     cfg = config_from_args(args)
@@ -113,10 +121,7 @@ def run(args: argparse.Namespace) -> dict:
     if args.server:
         with W2VLAClient(args.server, "grpc", timeout_s=30.0) as client:
             client.connect()
-            summary = evaluate(client, cfg, print_fn=pr)
-        summary["nice"] = os.getpriority(os.PRIO_PROCESS, 0)  # of the control loop; the server has its own
-        summary["autogroup_nice"] = autogroup_nice()
-        return summary
+            return _with_priority(evaluate(client, cfg, print_fn=pr))  # the control loop's; the server has its own
     import torch
 
     from w2vla_server.testing import start_server
@@ -139,10 +144,8 @@ def run(args: argparse.Namespace) -> dict:
     summary["server"] = "in-process w2vla_server (gRPC, 127.0.0.1)"
     summary["server_threads"] = torch.get_num_threads()
     summary["server_seed"] = args.seed
-    summary["nice"] = os.getpriority(os.PRIO_PROCESS, 0)
-    summary["autogroup_nice"] = autogroup_nice()  # the session's scheduling group (None: no autogroup)
     summary["session_prefix"] = cfg.session_prefix or None
-    return summary
+    return _with_priority(summary)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -124,16 +124,21 @@ def set_nice(n: int) -> int:
     return n
 
 
+def _autogroup_enabled() -> bool:
+    """Whether the kernel schedules by session groups (Linux: /proc/sys/kernel/sched_autogroup_enabled is 1)."""
+    try:
+        with open("/proc/sys/kernel/sched_autogroup_enabled") as f:
+            return f.read().strip() == "1"
+    except OSError:
+        return False  # not Linux, or a kernel without autogroup
+
+
 def _set_autogroup_nice(n: int) -> None:
     """Under Linux's autogroup scheduling (sched(7); /proc/sys/kernel/sched_autogroup_enabled = 1) the CPU is shared
     first between sessions' groups, and a thread's nice value only orders it within its group: the group's own nice
     (/proc/self/autogroup) is what weighs against other sessions' processes. It applies to the whole session."""
-    try:
-        with open("/proc/sys/kernel/sched_autogroup_enabled") as f:
-            if f.read().strip() != "1":
-                return
-    except OSError:
-        return  # not Linux, or a kernel without autogroup
+    if not _autogroup_enabled():
+        return
     try:
         with open("/proc/self/autogroup", "w") as f:
             f.write(str(n))
@@ -148,10 +153,9 @@ def _set_autogroup_nice(n: int) -> None:
 
 def autogroup_nice() -> Optional[int]:
     """The nice value of this process's autogroup, or None where autogroup scheduling is off or absent."""
+    if not _autogroup_enabled():
+        return None
     try:
-        with open("/proc/sys/kernel/sched_autogroup_enabled") as f:
-            if f.read().strip() != "1":
-                return None
         with open("/proc/self/autogroup") as f:  # "/autogroup-148 nice 0"
             return int(f.read().split()[-1])
     except (OSError, ValueError, IndexError):
