@@ -130,6 +130,51 @@ def test_the_built_in_recipe_loads_and_bad_recipes_name_the_problem(tmp_path):
         rc.load_recipe(bad)
 
 
+def test_every_seed_of_the_built_in_recipe_trains_against_the_same_frozen_wrist_encoder(tmp_path):
+    # The tiny preset's wrist encoder is random and frozen: without a shipped file each seed drew its own, where the
+    # paper-size model loads the same V-JEPA 2.1 weights in every run.
+    from safetensors.torch import load_file
+
+    from w2vla_core.model import W2VLA
+    from w2vla_core.train.trainer import base_model_config
+
+    r = rc.load_recipe("metaworld-pick-place")
+    shipped = rc.RECIPE_DIR / "tiny-wrist-encoder.pt"
+    assert shipped.is_file()
+    encoders = []
+    for seed in (1, 2):
+        cfgs = rc.stage_configs(r, tmp_path / "d", tmp_path / "o", seed=seed)
+        assert {c.wrist_checkpoint for c in cfgs} == {str(shipped.resolve())}
+        torch.manual_seed(cfgs[0].seed)  # what the trainer's set_seed does before it builds the model
+        encoders.append(W2VLA(base_model_config(cfgs[0])).wrist_encoder.encoder.state_dict())
+    assert encoders[0].keys() == encoders[1].keys()
+    for k in encoders[0]:
+        assert torch.equal(encoders[0][k], encoders[1][k]), k
+    # the file is the bundled checkpoint's encoder (the recipe's seed 0 drew it), so seed 0 trains as before
+    bundled = load_file(str(Path(__file__).resolve().parents[2] / "w2vla_sim/assets/tiny/model.safetensors"))
+    prefix = "wrist_encoder.encoder."
+    mine = {k[len(prefix) :]: v for k, v in bundled.items() if k.startswith(prefix)}
+    assert mine.keys() == encoders[0].keys()
+    for k, v in mine.items():
+        assert torch.equal(v, encoders[0][k]), k
+
+
+def test_a_recipe_files_relative_input_paths_are_relative_to_its_folder(tmp_path, monkeypatch):
+    folder = tmp_path / "recipes"
+    folder.mkdir()
+    doc = {
+        "name": "paths",
+        "base": {"preset": "tiny", "wrist_checkpoint": "enc.pt", "cot_labels": "/abs/labels"},
+        "stages": [{"name": "a", "steps": 1, "vlm_path": "../qwen"}],
+    }
+    (folder / "r.json").write_text(json.dumps(doc))
+    monkeypatch.chdir(tmp_path)  # not the recipe's folder: the paths must not follow the working directory
+    (cfg,) = rc.stage_configs(rc.load_recipe(folder / "r.json"), tmp_path / "d", tmp_path / "o")
+    assert cfg.wrist_checkpoint == str((folder / "enc.pt").resolve())
+    assert cfg.vlm_path == str((tmp_path / "qwen").resolve())
+    assert cfg.cot_labels == "/abs/labels"
+
+
 def test_shift_moves_content_and_keeps_clip_frames_aligned():
     x = torch.zeros(1, 3, 8, 8)
     x[0, :, 3, 4] = 1.0

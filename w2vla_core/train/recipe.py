@@ -15,7 +15,11 @@ A recipe is a JSON file (the built-in ones are ``w2vla_core/train/recipes/<name>
 Stage ``i`` trains ``base`` merged with its own fields (``model`` and ``optim`` merged key by key) on ``--dataset``
 into ``OUT/stages/<i>-<name>``, starting from stage ``i - 1``'s weights (``init_weights``: tensors matching by name
 and shape; a state encoder a stage adds starts fresh), with seed ``--seed + seed_offset``. ``first_episodes: N``
-trains on the dataset's first N episodes. When every stage is done the last one's servable files (``config.json``,
+trains on the dataset's first N episodes. A relative input path in a recipe (``wrist_checkpoint``, ``vlm_path``,
+``model_config``, ``cot_labels``) is relative to the recipe file's folder: the built-in pick-place recipe names
+``tiny-wrist-encoder.pt`` beside it, the tiny preset's random frozen wrist encoder (the one the recipe's seed 0
+drew), so that every seed trains against the same encoder as every run of the paper-size model loads the same
+V-JEPA 2.1 weights. When every stage is done the last one's servable files (``config.json``,
 ``model.safetensors``, ``vlm/``, ``tokenizer/``, ``normalization.json``) are copied to ``OUT``, which
 ``w2vla-serve --ckpt OUT`` loads, and ``OUT/recipe.json`` records the stages, their configs, seeds, wall and CPU
 time (each stage's over all of its runs: an interrupted stage's earlier runs count as its saved state records them).
@@ -60,6 +64,9 @@ SERVABLE = ("config.json", "model.safetensors", "vlm", "tokenizer", "normalizati
 STAGE_MARKER = "recipe_stage.json"
 # Fields a recipe may not set: the runner sets them per stage.
 _RUNNER_FIELDS = ("dataset", "out", "init_weights", "resume", "seed")
+# Input paths a recipe may name; a relative one is relative to the recipe file's folder (a built-in recipe's
+# files, e.g. the tiny preset's frozen wrist encoder, sit beside it).
+_PATH_FIELDS = ("wrist_checkpoint", "vlm_path", "model_config", "cot_labels")
 
 
 @dataclass(frozen=True)
@@ -110,6 +117,15 @@ def _deep(a: Mapping[str, Any], b: Mapping[str, Any]) -> dict[str, Any]:
     return out
 
 
+def _resolve_paths(fields: dict[str, Any], folder: Path) -> dict[str, Any]:
+    """`fields` with each relative input path (`_PATH_FIELDS`) made absolute against the recipe's `folder`."""
+    for k in _PATH_FIELDS:
+        v = fields.get(k)
+        if isinstance(v, str) and v and not Path(v).expanduser().is_absolute():
+            fields[k] = str((folder / v).resolve())
+    return fields
+
+
 def load_recipe(name_or_path: str | Path) -> Recipe:
     """A built-in recipe by name, or a recipe JSON file; ValueError naming what is wrong (and the known names)."""
     p = Path(name_or_path)
@@ -128,12 +144,13 @@ def load_recipe(name_or_path: str | Path) -> Recipe:
     unknown = set(doc) - {"name", "description", "record", "base", "stages"}
     if unknown:
         raise ValueError(f"recipe {p}: unknown keys {sorted(unknown)}")
-    base = dict(doc.get("base") or {})
+    base = _resolve_paths(dict(doc.get("base") or {}), p.parent)
     stages = []
     for i, s in enumerate(doc["stages"]):
         if not isinstance(s, dict) or not isinstance(s.get("name"), str) or not s["name"]:
             raise ValueError(f"recipe {p}: stages[{i}]: expected an object with a 'name'")
-        fields = {k: v for k, v in s.items() if k not in ("name", "first_episodes", "seed_offset")}
+        own = {k: v for k, v in s.items() if k not in ("name", "first_episodes", "seed_offset")}
+        fields = _resolve_paths(own, p.parent)
         first = s.get("first_episodes")
         if first is not None and (not isinstance(first, int) or isinstance(first, bool) or first < 1):
             raise ValueError(f"recipe {p}: stages[{i}].first_episodes: expected an int >= 1, got {first!r}")
