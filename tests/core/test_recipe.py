@@ -23,7 +23,7 @@ from w2vla_core.data.augment import ShiftAugmentedDataset, shift_images
 from w2vla_core.data.lerobot_writer import LeRobotWriter, demo_features, write_demo_dataset
 from w2vla_core.train import recipe as rc
 from w2vla_core.train.cli import main
-from w2vla_core.train.trainer import train
+from w2vla_core.train.trainer import TrainConfig, check_weights_source, train
 
 
 @pytest.fixture(scope="module")
@@ -130,33 +130,53 @@ def test_the_built_in_recipe_loads_and_bad_recipes_name_the_problem(tmp_path):
         rc.load_recipe(bad)
 
 
-def test_every_seed_of_the_built_in_recipe_trains_against_the_same_frozen_wrist_encoder(tmp_path):
+def test_every_seed_trains_against_the_shipped_frozen_wrist_encoder_and_its_checkpoints_store_it(root, tmp_path):
     # The tiny preset's wrist encoder is random and frozen: without a shipped file each seed drew its own, where the
     # paper-size model loads the same V-JEPA 2.1 weights in every run.
     from safetensors.torch import load_file
 
-    from w2vla_core.model import W2VLA
-    from w2vla_core.train.trainer import base_model_config
-
+    shipped = (rc.RECIPE_DIR / "tiny-wrist-encoder.pt").resolve()
     r = rc.load_recipe("metaworld-pick-place")
-    shipped = rc.RECIPE_DIR / "tiny-wrist-encoder.pt"
-    assert shipped.is_file()
-    encoders = []
     for seed in (1, 2):
         cfgs = rc.stage_configs(r, tmp_path / "d", tmp_path / "o", seed=seed)
-        assert {c.wrist_checkpoint for c in cfgs} == {str(shipped.resolve())}
-        torch.manual_seed(cfgs[0].seed)  # what the trainer's set_seed does before it builds the model
-        encoders.append(W2VLA(base_model_config(cfgs[0])).wrist_encoder.encoder.state_dict())
-    assert encoders[0].keys() == encoders[1].keys()
-    for k in encoders[0]:
-        assert torch.equal(encoders[0][k], encoders[1][k]), k
+        assert {c.wrist_init for c in cfgs} == {str(shipped)} and {c.wrist_checkpoint for c in cfgs} == {None}
+    # an explicit wrist source replaces the recipe's
+    (c,) = {
+        c.wrist_init for c in rc.stage_configs(r, tmp_path / "d", tmp_path / "o", overrides={"wrist_checkpoint": "x"})
+    }
+    assert c is None
     # the file is the bundled checkpoint's encoder (the recipe's seed 0 drew it), so seed 0 trains as before
-    bundled = load_file(str(Path(__file__).resolve().parents[2] / "w2vla_sim/assets/tiny/model.safetensors"))
     prefix = "wrist_encoder.encoder."
-    mine = {k[len(prefix) :]: v for k, v in bundled.items() if k.startswith(prefix)}
-    assert mine.keys() == encoders[0].keys()
-    for k, v in mine.items():
-        assert torch.equal(v, encoders[0][k]), k
+    bundled = load_file(str(Path(__file__).resolve().parents[2] / "w2vla_sim/assets/tiny/model.safetensors"))
+    file_sd = torch.load(shipped, weights_only=True)["ema_encoder"]
+    assert file_sd.keys() == {k[len(prefix) :] for k in bundled if k.startswith(prefix)}
+    for k, v in file_sd.items():
+        assert torch.equal(v, bundled[prefix + k]), k
+
+    # two seeds of a recipe naming the file: the same encoder, stored in every checkpoint, which then loads
+    # without the file (the shipped one would not be on a robot's server)
+    enc = tmp_path / "enc.pt"
+    shutil.copyfile(shipped, enc)
+    recipe = rc.load_recipe(_recipe_file(tmp_path, wrist_init=str(enc)))
+    for seed in (1, 2):
+        out = tmp_path / f"run{seed}"
+        rc.run_recipe(recipe, root, out, seed=seed, overrides={"progress": False}, say=lambda _line: None)
+        for folder in (out / "stages" / "1-first", out):
+            saved = load_file(str(folder / "model.safetensors"))
+            for k, v in file_sd.items():
+                assert torch.equal(saved[prefix + k], v), (folder, k)
+    enc.unlink()
+    ck = load_checkpoint(tmp_path / "run2")
+    assert ck.model.cfg.wrist_encoder.checkpoint is None
+    for k, v in ck.model.wrist_encoder.encoder.state_dict().items():
+        assert torch.equal(v, file_sd[k]), k
+
+
+def test_wrist_init_names_its_problems():
+    with pytest.raises(ValueError, match="train.wrist_init: .*one source"):
+        TrainConfig(dataset="d", wrist_init="a.pt", wrist_checkpoint="b.pt")
+    with pytest.raises(FileNotFoundError, match="train.wrist_init: .*does not exist"):
+        check_weights_source(TrainConfig(dataset="d", wrist_init="/nonexistent/enc.pt"))
 
 
 def test_a_recipe_files_relative_input_paths_are_relative_to_its_folder(tmp_path, monkeypatch):

@@ -119,6 +119,12 @@ def build_parser() -> argparse.ArgumentParser:
         "wrist_encoder.checkpoint. Required like --vlm-path",
     )
     a(
+        "--wrist-init",
+        metavar="PT",
+        help="initialise the frozen wrist encoder from this V-JEPA 2.1 .pt (key ema_encoder) and store its weights in "
+        "the checkpoints (--wrist-checkpoint references the file instead); not with --wrist-checkpoint",
+    )
+    a(
         "--allow-random-init",
         action="store_true",
         help="train a model other than the tiny preset from random weights (a random Qwen3-VL with a byte-level "

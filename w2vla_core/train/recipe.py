@@ -15,11 +15,13 @@ A recipe is a JSON file (the built-in ones are ``w2vla_core/train/recipes/<name>
 Stage ``i`` trains ``base`` merged with its own fields (``model`` and ``optim`` merged key by key) on ``--dataset``
 into ``OUT/stages/<i>-<name>``, starting from stage ``i - 1``'s weights (``init_weights``: tensors matching by name
 and shape; a state encoder a stage adds starts fresh), with seed ``--seed + seed_offset``. ``first_episodes: N``
-trains on the dataset's first N episodes. A relative input path in a recipe (``wrist_checkpoint``, ``vlm_path``,
-``model_config``, ``cot_labels``) is relative to the recipe file's folder: the built-in pick-place recipe names
-``tiny-wrist-encoder.pt`` beside it, the tiny preset's random frozen wrist encoder (the one the recipe's seed 0
-drew), so that every seed trains against the same encoder as every run of the paper-size model loads the same
-V-JEPA 2.1 weights. When every stage is done the last one's servable files (``config.json``,
+trains on the dataset's first N episodes. A relative input path in a recipe (``wrist_init``, ``wrist_checkpoint``,
+``vlm_path``, ``model_config``, ``cot_labels``) is relative to the recipe file's folder: the built-in pick-place
+recipe's ``wrist_init`` names ``tiny-wrist-encoder.pt`` beside it, the tiny preset's random frozen wrist encoder
+(the one the recipe's seed 0 drew), so that every seed trains against the same encoder, as every run of the
+paper-size model loads the same V-JEPA 2.1 weights; the checkpoints store it, so they load anywhere. A
+``--wrist-checkpoint`` or ``--wrist-init`` given to the runner replaces the recipe's wrist source. When every
+stage is done the last one's servable files (``config.json``,
 ``model.safetensors``, ``vlm/``, ``tokenizer/``, ``normalization.json``) are copied to ``OUT``, which
 ``w2vla-serve --ckpt OUT`` loads, and ``OUT/recipe.json`` records the stages, their configs, seeds, wall and CPU
 time (each stage's over all of its runs: an interrupted stage's earlier runs count as its saved state records them).
@@ -66,7 +68,9 @@ STAGE_MARKER = "recipe_stage.json"
 _RUNNER_FIELDS = ("dataset", "out", "init_weights", "resume", "seed")
 # Input paths a recipe may name; a relative one is relative to the recipe file's folder (a built-in recipe's
 # files, e.g. the tiny preset's frozen wrist encoder, sit beside it).
-_PATH_FIELDS = ("wrist_checkpoint", "vlm_path", "model_config", "cot_labels")
+_PATH_FIELDS = ("wrist_checkpoint", "wrist_init", "vlm_path", "model_config", "cot_labels")
+# An override of one source of the wrist encoder replaces the recipe's other one.
+_WRIST_SOURCES = ("wrist_checkpoint", "wrist_init")
 
 
 @dataclass(frozen=True)
@@ -184,8 +188,13 @@ def stage_configs(
     """The TrainConfig of every stage: base < stage < `overrides` (e.g. {"device": "cpu", "progress": False})."""
     out = Path(out)
     cfgs: list[TrainConfig] = []
+    over = dict(overrides or {})
     for i, s in enumerate(recipe.stages):
-        d = _merged(_merged(recipe.base, s.fields), dict(overrides or {}))
+        d = _merged(recipe.base, s.fields)
+        for k in _WRIST_SOURCES:
+            if over.get(k):
+                d.update({o: None for o in _WRIST_SOURCES if o != k})
+        d = _merged(d, over)
         if s.first_episodes is not None:
             d["episodes"] = list(range(s.first_episodes))
         d.update(

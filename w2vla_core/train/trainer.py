@@ -95,6 +95,10 @@ class TrainConfig:
     vlm_path: str | None = None
     # Local V-JEPA 2.1 encoder .pt (key ema_encoder) or transformers VJEPA2 folder (sets wrist_encoder.checkpoint).
     wrist_checkpoint: str | None = None
+    # A V-JEPA 2.1 encoder .pt (key ema_encoder) that initialises the frozen wrist encoder, whose weights the
+    # checkpoints then store (wrist_checkpoint instead references its file by path and leaves them out): for a small
+    # encoder every run should share, e.g. the tiny preset's random stand-in that the built-in recipes name.
+    wrist_init: str | None = None
     # Train a model other than the tiny preset without vlm_path / wrist_checkpoint (random weights, byte-level
     # tokenizer); without it such a run is refused before any work (w2vla_core.pretrained.check_pretrained_paths).
     allow_random_init: bool = False
@@ -191,6 +195,11 @@ class TrainConfig:
         check(self.mixed_precision in ("auto", "no", "bf16", "fp16"), "mixed_precision", "'auto', 'no', 'bf16', 'fp16'")
         check(self.ddp_find_unused in ("auto", "on", "off"), "ddp_find_unused", "'auto', 'on' or 'off'")
         check(self.stats_source in ("auto", "meta", "compute"), "stats_source", "'auto', 'meta' or 'compute'")
+        check(
+            not (self.wrist_init and self.wrist_checkpoint),
+            "wrist_init",
+            f"no wrist_init beside wrist_checkpoint={self.wrist_checkpoint!r} (one source for the wrist encoder)",
+        )
         known = {f.name for f in dataclasses.fields(OptimConfig)}
         bad = set(self.optim) - known
         if bad:
@@ -306,8 +315,24 @@ def check_weights_source(tc: TrainConfig) -> W2VLAConfig:
     from w2vla_core.pretrained import check_pretrained_paths
 
     cfg = base_model_config(tc)
+    checked = cfg
+    if tc.wrist_init:
+        if not os.path.isfile(tc.wrist_init):
+            raise FileNotFoundError(
+                f"train.wrist_init: expected a V-JEPA 2.1 encoder .pt file (key ema_encoder), got {tc.wrist_init!r}, "
+                "which does not exist"
+            )
+        if cfg.wrist_encoder.kind != "vjepa2.1":
+            raise ValueError(
+                f"train.wrist_init: expected wrist_encoder.kind 'vjepa2.1' (an official .pt), got "
+                f"{cfg.wrist_encoder.kind!r}"
+            )
+        # the file gives the wrist weights, as wrist_checkpoint would
+        checked = dataclasses.replace(
+            cfg, wrist_encoder=dataclasses.replace(cfg.wrist_encoder, checkpoint=tc.wrist_init)
+        )
     weights_elsewhere = bool(tc.init_weights) or _resolve_resume(tc) is not None
-    check_pretrained_paths(cfg, allow_random_init=tc.allow_random_init or weights_elsewhere)
+    check_pretrained_paths(checked, allow_random_init=tc.allow_random_init or weights_elsewhere)
     return cfg
 
 
@@ -557,6 +582,8 @@ def train(tc: TrainConfig) -> TrainResult:
     model = W2VLA(cfg)
     if tc.init_weights:
         init_weights(model, tc.init_weights)
+    if tc.wrist_init:
+        model.wrist_encoder.encoder.load_official_checkpoint(tc.wrist_init)
     upcast = fp32_master_weights(model)
     if upcast:
         logger.info(
