@@ -141,10 +141,8 @@ def test_every_seed_trains_against_the_shipped_frozen_wrist_encoder_and_its_chec
         cfgs = rc.stage_configs(r, tmp_path / "d", tmp_path / "o", seed=seed)
         assert {c.wrist_init for c in cfgs} == {str(shipped)} and {c.wrist_checkpoint for c in cfgs} == {None}
     # an explicit wrist source replaces the recipe's
-    (c,) = {
-        c.wrist_init for c in rc.stage_configs(r, tmp_path / "d", tmp_path / "o", overrides={"wrist_checkpoint": "x"})
-    }
-    assert c is None
+    replaced = rc.stage_configs(r, tmp_path / "d", tmp_path / "o", overrides={"wrist_checkpoint": "x"})
+    assert {(c.wrist_init, c.wrist_checkpoint) for c in replaced} == {(None, "x")}
     # the file is the bundled checkpoint's encoder (the recipe's seed 0 drew it), so seed 0 trains as before
     prefix = "wrist_encoder.encoder."
     bundled = load_file(str(Path(__file__).resolve().parents[2] / "w2vla_sim/assets/tiny/model.safetensors"))
@@ -177,6 +175,10 @@ def test_wrist_init_names_its_problems():
         TrainConfig(dataset="d", wrist_init="a.pt", wrist_checkpoint="b.pt")
     with pytest.raises(FileNotFoundError, match="train.wrist_init: .*does not exist"):
         check_weights_source(TrainConfig(dataset="d", wrist_init="/nonexistent/enc.pt"))
+    shipped = str(rc.RECIPE_DIR / "tiny-wrist-encoder.pt")
+    other = {"wrist_encoder": {"checkpoint": shipped}}  # e.g. from a --model-config that records one
+    with pytest.raises(ValueError, match="train.wrist_init: expected no wrist_encoder.checkpoint"):
+        check_weights_source(TrainConfig(dataset="d", wrist_init=shipped, model=other))
 
 
 def test_a_recipe_files_relative_input_paths_are_relative_to_its_folder(tmp_path, monkeypatch):
@@ -185,7 +187,7 @@ def test_a_recipe_files_relative_input_paths_are_relative_to_its_folder(tmp_path
     doc = {
         "name": "paths",
         "base": {"preset": "tiny", "wrist_checkpoint": "enc.pt", "cot_labels": "/abs/labels"},
-        "stages": [{"name": "a", "steps": 1, "vlm_path": "../qwen"}],
+        "stages": [{"name": "a", "steps": 1, "vlm_path": "../qwen", "model_config": "~/cfg.json"}],
     }
     (folder / "r.json").write_text(json.dumps(doc))
     monkeypatch.chdir(tmp_path)  # not the recipe's folder: the paths must not follow the working directory
@@ -193,6 +195,7 @@ def test_a_recipe_files_relative_input_paths_are_relative_to_its_folder(tmp_path
     assert cfg.wrist_checkpoint == str((folder / "enc.pt").resolve())
     assert cfg.vlm_path == str((tmp_path / "qwen").resolve())
     assert cfg.cot_labels == "/abs/labels"
+    assert cfg.model_config == str(Path("~/cfg.json").expanduser())
 
 
 def test_shift_moves_content_and_keeps_clip_frames_aligned():

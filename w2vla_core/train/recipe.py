@@ -125,8 +125,9 @@ def _resolve_paths(fields: dict[str, Any], folder: Path) -> dict[str, Any]:
     """`fields` with each relative input path (`_PATH_FIELDS`) made absolute against the recipe's `folder`."""
     for k in _PATH_FIELDS:
         v = fields.get(k)
-        if isinstance(v, str) and v and not Path(v).expanduser().is_absolute():
-            fields[k] = str((folder / v).resolve())
+        if isinstance(v, str) and v:
+            path = Path(v).expanduser()
+            fields[k] = str(path if path.is_absolute() else (folder / path).resolve())
     return fields
 
 

@@ -322,6 +322,11 @@ def check_weights_source(tc: TrainConfig) -> W2VLAConfig:
                 f"train.wrist_init: expected a V-JEPA 2.1 encoder .pt file (key ema_encoder), got {tc.wrist_init!r}, "
                 "which does not exist"
             )
+        if cfg.wrist_encoder.checkpoint:
+            raise ValueError(
+                f"train.wrist_init: expected no wrist_encoder.checkpoint in the model config beside it (one source "
+                f"for the wrist encoder), got {cfg.wrist_encoder.checkpoint!r}"
+            )
         if cfg.wrist_encoder.kind != "vjepa2.1":
             raise ValueError(
                 f"train.wrist_init: expected wrist_encoder.kind 'vjepa2.1' (an official .pt), got "
