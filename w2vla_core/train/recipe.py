@@ -190,12 +190,10 @@ def stage_configs(
     out = Path(out)
     cfgs: list[TrainConfig] = []
     over = dict(overrides or {})
+    # a wrist source given in `overrides` clears the recipe's other one
+    cleared = {o: None for k in _WRIST_SOURCES if over.get(k) for o in _WRIST_SOURCES if o != k}
     for i, s in enumerate(recipe.stages):
-        d = _merged(recipe.base, s.fields)
-        for k in _WRIST_SOURCES:
-            if over.get(k):
-                d.update({o: None for o in _WRIST_SOURCES if o != k})
-        d = _merged(d, over)
+        d = _merged({**_merged(recipe.base, s.fields), **cleared}, over)
         if s.first_episodes is not None:
             d["episodes"] = list(range(s.first_episodes))
         d.update(
