@@ -170,6 +170,31 @@ def test_every_seed_trains_against_the_shipped_frozen_wrist_encoder_and_its_chec
         assert torch.equal(v, file_sd[k]), k
 
 
+def test_a_finished_stage_is_matched_by_its_input_files_content_and_its_place_in_the_run(root, tmp_path):
+    # Its marker used to compare absolute paths: a run folder that moved, or the package's encoder file installed
+    # elsewhere, was refused as "another config" though it trains the same.
+    enc = tmp_path / "a" / "enc.pt"
+    enc.parent.mkdir()
+    shutil.copyfile(rc.RECIPE_DIR / "tiny-wrist-encoder.pt", enc)
+    quiet = {"progress": False}
+    rc.run_recipe(rc.load_recipe(_recipe_file(tmp_path, wrist_init=str(enc))), root, tmp_path / "run", overrides=quiet)
+    shutil.move(tmp_path / "run", tmp_path / "moved")
+    moved_enc = tmp_path / "b" / "enc.pt"
+    moved_enc.parent.mkdir()
+    shutil.move(enc, moved_enc)
+    recipe = rc.load_recipe(_recipe_file(tmp_path, wrist_init=str(moved_enc)))
+    lines: list[str] = []
+    rc.run_recipe(recipe, root, tmp_path / "moved", overrides=quiet, say=lines.append)
+    assert sum("done, skipped" in line for line in lines) == 2, lines
+
+    sd = torch.load(moved_enc, weights_only=True)
+    k = next(iter(sd["ema_encoder"]))
+    sd["ema_encoder"][k] = sd["ema_encoder"][k] + 1.0  # same path, other weights: not the stage that was trained
+    torch.save(sd, moved_enc)
+    with pytest.raises(ValueError, match=r"another config \(fields \['wrist_init'\] differ\)"):
+        rc.run_recipe(recipe, root, tmp_path / "moved", overrides=quiet, say=lines.append)
+
+
 def test_wrist_init_names_its_problems():
     with pytest.raises(ValueError, match="train.wrist_init: .*one source"):
         TrainConfig(dataset="d", wrist_init="a.pt", wrist_checkpoint="b.pt")

@@ -36,6 +36,7 @@ runs); each stage shows the trainer's own progress bar.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import logging
 import shutil
@@ -213,6 +214,36 @@ def _stage_record(tc: TrainConfig) -> dict[str, Any]:
     return d
 
 
+def _input_digests(tc: TrainConfig) -> dict[str, str]:
+    """sha256 of each input file a stage names (`_PATH_FIELDS` that are files, e.g. the shipped wrist encoder): a
+    finished stage is matched by what its inputs hold, not where they were."""
+    out = {}
+    for k in _PATH_FIELDS:
+        v = getattr(tc, k, None)
+        if v and Path(v).is_file():
+            h = hashlib.sha256()
+            with open(v, "rb") as f:
+                for block in iter(lambda: f.read(1 << 20), b""):
+                    h.update(block)
+            out[k] = h.hexdigest()
+    return out
+
+
+def _comparable(
+    config: Mapping[str, Any], digests: Mapping[str, str], run: Path, by_digest: set[str]
+) -> dict[str, Any]:
+    """A stage record as the finished-stage check compares it: paths inside the run's folder relative to it (a run
+    folder that moved still matches), and the input files in `by_digest` by content."""
+    d = dict(config)
+    for k in ("out", "init_weights"):
+        v = d.get(k)
+        if isinstance(v, str) and Path(v).resolve().is_relative_to(run.resolve()):
+            d[k] = "<out>/" + Path(v).resolve().relative_to(run.resolve()).as_posix()
+    for k in by_digest:
+        d[k] = "sha256:" + digests[k]
+    return d
+
+
 def _fmt_s(s: float) -> str:
     s = max(0.0, s)
     return f"{int(s // 3600)}h{int(s % 3600 // 60):02d}m" if s >= 3600 else f"{int(s // 60)}m{int(s % 60):02d}s"
@@ -279,12 +310,16 @@ def run_recipe(
         sdir = Path(tc.out)
         marker = sdir / STAGE_MARKER
         want = _stage_record(tc)
+        digests = _input_digests(tc)
         if marker.is_file():
             have = json.loads(marker.read_text())
-            if have.get("config") != want:
-                diff = sorted(
-                    k for k in set(want) | set(have.get("config", {})) if want.get(k) != have["config"].get(k)
-                )
+            h_cfg, h_dig = have.get("config") or {}, have.get("inputs") or {}
+            # A marker written before inputs were digested compares them by path.
+            both = set(digests) & set(h_dig)
+            h_run = Path(h_cfg.get("out") or sdir).parent.parent  # <run>/stages/<i>-<name>
+            h_cmp, w_cmp = _comparable(h_cfg, h_dig, h_run, both), _comparable(want, digests, out, both)
+            if h_cmp != w_cmp:
+                diff = sorted(k for k in set(w_cmp) | set(h_cmp) if w_cmp.get(k) != h_cmp.get(k))
                 raise ValueError(
                     f"recipe: {sdir} holds a finished stage trained with another config (fields {diff} differ); "
                     "pass another --out"
@@ -322,7 +357,7 @@ def run_recipe(
             "losses": result.losses,
         }
         rows.append(row)
-        marker.write_text(json.dumps({"config": want, "row": row}, indent=2))
+        marker.write_text(json.dumps({"config": want, "inputs": digests, "row": row}, indent=2))
     copy_servable(cfgs[-1].out, out)
     summary = {
         "recipe": recipe.name,
