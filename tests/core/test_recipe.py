@@ -291,3 +291,45 @@ def test_flags_a_recipe_would_drop_are_refused_by_name(flags, tmp_path, capsys):
     err = capsys.readouterr().err
     assert f"--recipe: {flags[0]} do not apply to a recipe" in err
     assert not (tmp_path / "o").exists()
+
+
+def test_the_mt10_recipe_starts_from_the_bundled_checkpoint_and_init_weights_replaces_it(tmp_path):
+    r = rc.load_recipe("metaworld-mt10")
+    bundled = Path(rc.__file__).resolve().parents[2] / "w2vla_sim" / "assets" / "tiny"
+    assert r.init == str(bundled) and (bundled / "model.safetensors").is_file()
+    (cfg,) = rc.stage_configs(r, tmp_path / "d", tmp_path / "o")
+    assert cfg.init_weights == str(bundled) and cfg.state_dim == 4 and cfg.lr_scale == 0.5
+    assert cfg.model["action_head"]["action_horizon"] == 16  # the bundled checkpoint's horizon
+    (cfg,) = rc.stage_configs(r, tmp_path / "d", tmp_path / "o", overrides={"init_weights": "/elsewhere"})
+    assert cfg.init_weights == "/elsewhere"
+    assert "starts from: " + str(bundled) in rc.describe(["metaworld-mt10"])
+
+    doc = json.loads(_recipe_file(tmp_path).read_text())
+    folder = tmp_path / "recipes"
+    folder.mkdir()
+    (folder / "r.json").write_text(json.dumps({**doc, "init": "../start"}))
+    cfgs = rc.stage_configs(rc.load_recipe(folder / "r.json"), tmp_path / "d", tmp_path / "o")
+    # relative to the recipe's folder; only the first stage starts from it, the second from the first
+    assert cfgs[0].init_weights == str((tmp_path / "start").resolve()) and cfgs[1].init_weights == cfgs[0].out
+    (folder / "r.json").write_text(json.dumps({**doc, "init": 3}))
+    with pytest.raises(ValueError, match="init: expected a checkpoint folder path, got 3"):
+        rc.load_recipe(folder / "r.json")
+
+
+def test_a_recipes_first_stage_trains_from_its_init_weights(root, tmp_path):
+    bundled = Path(rc.__file__).resolve().parents[2] / "w2vla_sim" / "assets" / "tiny"
+    doc = json.loads(_recipe_file(tmp_path).read_text())
+    doc["stages"] = [{"name": "only", "steps": 1}]
+    runs = {}
+    for name, init in [("from-bundled", str(bundled)), ("random", None)]:
+        p = tmp_path / f"{name}.json"
+        p.write_text(json.dumps({**doc, **({"init": init} if init else {})}))
+        rc.run_recipe(rc.load_recipe(p), root, tmp_path / name, overrides={"progress": False}, say=lambda _: None)
+        runs[name] = load_checkpoint(tmp_path / name).model.state_dict()
+    start = load_checkpoint(bundled).model.state_dict()
+    # a trained tensor of the language model: one AdamW step moves it by about the learning rate from where it began
+    names = [k for k in start if k.startswith("vlm.") and k.endswith("weight") and start[k].ndim == 2]
+    assert names
+    for k in names[:5]:
+        assert (runs["from-bundled"][k] - start[k]).abs().max() < 5e-3, k
+        assert (runs["random"][k] - start[k]).abs().max() > 5e-2, k

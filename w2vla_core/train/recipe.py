@@ -8,15 +8,18 @@
 A recipe is a JSON file (the built-in ones are ``w2vla_core/train/recipes/<name>.json``)::
 
     {"name": "...", "description": "...", "record": "<the command that records its data>",
+     "init": "<optional: a checkpoint folder the first stage starts from>",
      "base": {<TrainConfig fields every stage shares>},
      "stages": [{"name": "vision", "first_episodes": 50, "seed_offset": 0, <TrainConfig fields of this stage>},
                 ...]}
 
 Stage ``i`` trains ``base`` merged with its own fields (``model`` and ``optim`` merged key by key) on ``--dataset``
 into ``OUT/stages/<i>-<name>``, starting from stage ``i - 1``'s weights (``init_weights``: tensors matching by name
-and shape; a state encoder a stage adds starts fresh), with seed ``--seed + seed_offset``. ``first_episodes: N``
+and shape; a state encoder a stage adds starts fresh), with seed ``--seed + seed_offset``. The first stage starts
+from the recipe's ``init`` when it names one (the built-in MT10 recipe names the bundled pick-place checkpoint),
+else from random weights; ``--init-weights DIR`` replaces it. ``first_episodes: N``
 trains on the dataset's first N episodes. A relative input path in a recipe (``wrist_init``, ``wrist_checkpoint``,
-``vlm_path``, ``model_config``, ``cot_labels``) is relative to the recipe file's folder: the built-in pick-place
+``vlm_path``, ``model_config``, ``cot_labels``, ``init``) is relative to the recipe file's folder: the built-in pick-place
 recipe's ``wrist_init`` names ``tiny-wrist-encoder.pt`` beside it, the tiny preset's random frozen wrist encoder
 (the one the recipe's seed 0 drew), so that every seed trains against the same encoder, as every run of the
 paper-size model loads the same V-JEPA 2.1 weights; the checkpoints store it, so they load anywhere. A
@@ -94,6 +97,8 @@ class Recipe:
     # How the recipe's data is recorded (documentation; printed by --list-recipes).
     record: str = ""
     source: str = ""
+    # A checkpoint folder the first stage starts from (None: random weights).
+    init: str | None = None
 
     @property
     def total_steps(self) -> int:
@@ -122,9 +127,9 @@ def _deep(a: Mapping[str, Any], b: Mapping[str, Any]) -> dict[str, Any]:
     return out
 
 
-def _resolve_paths(fields: dict[str, Any], folder: Path) -> dict[str, Any]:
-    """`fields` with each relative input path (`_PATH_FIELDS`) made absolute against the recipe's `folder`."""
-    for k in _PATH_FIELDS:
+def _resolve_paths(fields: dict[str, Any], folder: Path, keys: Sequence[str] = _PATH_FIELDS) -> dict[str, Any]:
+    """`fields` with each relative input path (`keys`) made absolute against the recipe's `folder`."""
+    for k in keys:
         v = fields.get(k)
         if isinstance(v, str) and v:
             path = Path(v).expanduser()
@@ -147,10 +152,15 @@ def load_recipe(name_or_path: str | Path) -> Recipe:
         raise ValueError(f"recipe {p}: expected a JSON object ({e})") from None
     if not isinstance(doc, dict) or not isinstance(doc.get("stages"), list) or not doc["stages"]:
         raise ValueError(f"recipe {p}: expected a JSON object with a non-empty 'stages' list")
-    unknown = set(doc) - {"name", "description", "record", "base", "stages"}
+    unknown = set(doc) - {"name", "description", "record", "init", "base", "stages"}
     if unknown:
         raise ValueError(f"recipe {p}: unknown keys {sorted(unknown)}")
     base = _resolve_paths(dict(doc.get("base") or {}), p.parent)
+    init = doc.get("init")
+    if init is not None:
+        if not isinstance(init, str) or not init:
+            raise ValueError(f"recipe {p}: init: expected a checkpoint folder path, got {init!r}")
+        init = _resolve_paths({"init": init}, p.parent, ("init",))["init"]
     stages = []
     for i, s in enumerate(doc["stages"]):
         if not isinstance(s, dict) or not isinstance(s.get("name"), str) or not s["name"]:
@@ -176,6 +186,7 @@ def load_recipe(name_or_path: str | Path) -> Recipe:
         stages=tuple(stages),
         record=str(doc.get("record", "")),
         source=str(p),
+        init=init,
     )
 
 
@@ -201,7 +212,7 @@ def stage_configs(
             dataset=str(dataset),
             out=str(out / "stages" / f"{i + 1}-{s.name}"),
             seed=int(seed) + s.seed_offset,
-            init_weights=cfgs[-1].out if cfgs else d.get("init_weights"),
+            init_weights=cfgs[-1].out if cfgs else (d.get("init_weights") or recipe.init),
         )
         cfgs.append(TrainConfig.from_dict(d))
     return cfgs
@@ -385,5 +396,8 @@ def describe(names: Sequence[str] | None = None) -> str:
     for n in names or list_recipes():
         r = load_recipe(n)
         stages = ", ".join(f"{s.name}" for s in r.stages)
-        parts.append(f"{r.name}: {r.description}\n  stages: {stages} ({r.total_steps} steps)\n  data: {r.record}")
+        start = f"\n  starts from: {r.init}" if r.init else ""
+        parts.append(
+            f"{r.name}: {r.description}\n  stages: {stages} ({r.total_steps} steps){start}\n  data: {r.record}"
+        )
     return "\n".join(parts)
