@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from safetensors.torch import load_file, save_file
 
 pytest.importorskip("pyarrow")
 pytest.importorskip("accelerate")
@@ -333,3 +334,18 @@ def test_a_recipes_first_stage_trains_from_its_init_weights(root, tmp_path):
     for k in names[:5]:
         assert (runs["from-bundled"][k] - start[k]).abs().max() < 5e-3, k
         assert (runs["random"][k] - start[k]).abs().max() > 5e-2, k
+
+    # The finished stage is matched by the init checkpoint's weights, not its path: a copy elsewhere (another
+    # install of the package) is the same start; changed weights at that path are another start.
+    copy = tmp_path / "copy"
+    shutil.copytree(bundled, copy)
+    p = tmp_path / "from-copy.json"
+    p.write_text(json.dumps({**doc, "init": str(copy)}))
+    lines: list[str] = []
+    rc.run_recipe(rc.load_recipe(p), root, tmp_path / "from-bundled", overrides={"progress": False}, say=lines.append)
+    assert any("done, skipped" in line for line in lines)
+    tensors = load_file(copy / "model.safetensors")
+    tensors[names[0]] = tensors[names[0]] + 1.0
+    save_file(tensors, copy / "model.safetensors")
+    with pytest.raises(ValueError, match=r"another config \(fields \['init_weights'\] differ"):
+        rc.run_recipe(rc.load_recipe(p), root, tmp_path / "from-bundled", overrides={"progress": False}, say=print)

@@ -84,7 +84,9 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="NAME|FILE",
         help="run a training recipe: its stages in order on --dataset into --out (w2vla_core.train.recipe; "
         "--list-recipes names the built-in ones); other training flags override every stage (--set, --config, "
-        "--ckpt, --eval-episodes, --print-config are refused: edit a copy of the recipe instead)",
+        "--ckpt, --eval-episodes, --print-config are refused: edit a copy of the recipe instead), except "
+        "--init-weights, which replaces the recipe's 'init' for the first stage only, and --episodes, which a "
+        "stage's first_episodes replaces",
     )
     a("--list-recipes", action="store_true", help="print the built-in recipes and exit")
     a(
@@ -104,7 +106,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--init-weights",
         metavar="DIR",
         help="fine-tune: initialise from this checkpoint's weights (tensors matching by name and shape; the rest, "
-        "e.g. a state encoder it lacks, keep their fresh init)",
+        "e.g. a state encoder it lacks, keep their fresh init); with --recipe, the first stage's start, replacing "
+        "the recipe's 'init'",
     )
     a(
         "--vlm-path",

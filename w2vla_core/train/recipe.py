@@ -2,6 +2,8 @@
 
     MUJOCO_GL=egl w2vla-sim record --env metaworld/pick-place-v3 --episodes 200 --size 64 --seed 0 --out data/pp200
     w2vla-train --recipe metaworld-pick-place --dataset data/pp200 --out runs/pp --seed 0
+    MUJOCO_GL=egl w2vla-sim record --env mt10 --episodes 100 --size 64 --seed 0 --workers 2 --out data/mt10-100
+    w2vla-train --recipe metaworld-mt10 --dataset data/mt10-100 --out runs/mt10 --seed 0   # from the bundled one
     w2vla-train --recipe my_recipe.json --dataset D --out O          # a recipe file of your own
     w2vla-train --list-recipes
 
@@ -19,8 +21,8 @@ and shape; a state encoder a stage adds starts fresh), with seed ``--seed + seed
 from the recipe's ``init`` when it names one (the built-in MT10 recipe names the bundled pick-place checkpoint),
 else from random weights; ``--init-weights DIR`` replaces it. ``first_episodes: N``
 trains on the dataset's first N episodes. A relative input path in a recipe (``wrist_init``, ``wrist_checkpoint``,
-``vlm_path``, ``model_config``, ``cot_labels``, ``init``) is relative to the recipe file's folder: the built-in pick-place
-recipe's ``wrist_init`` names ``tiny-wrist-encoder.pt`` beside it, the tiny preset's random frozen wrist encoder
+``vlm_path``, ``model_config``, ``cot_labels``, ``init``) is relative to the recipe file's folder: the built-in
+recipes' ``wrist_init`` names ``tiny-wrist-encoder.pt`` beside it, the tiny preset's random frozen wrist encoder
 (the one the recipe's seed 0 drew), so that every seed trains against the same encoder, as every run of the
 paper-size model loads the same V-JEPA 2.1 weights; the checkpoints store it, so they load anywhere. A
 ``--wrist-checkpoint`` or ``--wrist-init`` given to the runner replaces the recipe's wrist source. When every
@@ -68,7 +70,8 @@ logger = logging.getLogger(__name__)
 RECIPE_DIR = Path(__file__).resolve().parent / "recipes"
 SERVABLE = ("config.json", "model.safetensors", "vlm", "tokenizer", "normalization.json")
 STAGE_MARKER = "recipe_stage.json"
-# Fields a recipe may not set: the runner sets them per stage.
+# Fields a recipe may not set: the runner sets them per stage (the first stage's init_weights comes from the recipe's
+# top-level `init` or --init-weights).
 _RUNNER_FIELDS = ("dataset", "out", "init_weights", "resume", "seed")
 # Input paths a recipe may name; a relative one is relative to the recipe file's folder (a built-in recipe's
 # files, e.g. the tiny preset's frozen wrist encoder, sit beside it).
@@ -174,7 +177,10 @@ def load_recipe(name_or_path: str | Path) -> Recipe:
     for where, d in [("base", base)] + [(f"stages[{i}]", s.fields) for i, s in enumerate(stages)]:
         taken = [k for k in _RUNNER_FIELDS if k in d]
         if taken:
-            raise ValueError(f"recipe {p}: {where}: {taken} are set by the runner (--dataset, --out, --seed)")
+            raise ValueError(
+                f"recipe {p}: {where}: {taken} are set by the runner (--dataset, --out, --seed; a checkpoint to start "
+                "from is the recipe's top-level 'init' or --init-weights)"
+            )
         try:
             TrainConfig.from_dict(_merged(base, d) if where != "base" else d)  # unknown fields, bad values
         except (TypeError, ValueError) as e:
@@ -225,18 +231,24 @@ def _stage_record(tc: TrainConfig) -> dict[str, Any]:
     return d
 
 
-def _input_digests(tc: TrainConfig) -> dict[str, str]:
-    """sha256 of each input file a stage names (`_PATH_FIELDS` that are files, e.g. the shipped wrist encoder): a
-    finished stage is matched by what its inputs hold, not where they were."""
-    out = {}
-    for k in _PATH_FIELDS:
-        v = getattr(tc, k, None)
-        if v and Path(v).is_file():
-            h = hashlib.sha256()
-            with open(v, "rb") as f:
-                for block in iter(lambda: f.read(1 << 20), b""):
-                    h.update(block)
-            out[k] = h.hexdigest()
+def _sha256(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _input_digests(tc: TrainConfig, run: Path) -> dict[str, str]:
+    """sha256 of each input file a stage names (`_PATH_FIELDS` that are files, e.g. the shipped wrist encoder, and
+    the weights file of an `init_weights` checkpoint outside the run, e.g. a recipe's `init`): a finished stage is
+    matched by what its inputs hold, not where they were. A stage inside the run is matched by its own marker."""
+    out = {k: _sha256(v) for k in _PATH_FIELDS if (v := getattr(tc, k, None)) and Path(v).is_file()}
+    init = Path(tc.init_weights) if tc.init_weights else None
+    if init is not None and not init.resolve().is_relative_to(run.resolve()):
+        weights = init / "model.safetensors" if init.is_dir() else init
+        if weights.is_file():
+            out["init_weights"] = _sha256(weights)
     return out
 
 
@@ -321,7 +333,7 @@ def run_recipe(
         sdir = Path(tc.out)
         marker = sdir / STAGE_MARKER
         want = _stage_record(tc)
-        digests = _input_digests(tc)
+        digests = _input_digests(tc, out)
         if marker.is_file():
             have = json.loads(marker.read_text())
             h_cfg, h_dig = have.get("config") or {}, have.get("inputs") or {}
