@@ -14,6 +14,7 @@
     {"episodes": 50, "successes": 50, "attempts": 50, "success_rate": 1.0, "frames": 2900, "seconds": 48.1, ...}
 
 It exits 1 if fewer than ``--episodes`` successful episodes (per env) could be recorded within ``--max-attempts``.
+``--resume`` continues an interrupted recording from ``OUT.partial/`` (`w2vla_sim.record`).
 
 ``eval_main`` is the ``w2vla-eval`` entry point: `w2vla_sim.eval`; `w2vla_sim.mt10` with ``--suite mt10``;
 `w2vla_sim.libero_eval` with a LIBERO ``--suite``.
@@ -74,6 +75,12 @@ def _parser() -> argparse.ArgumentParser:
         help="Gaussian noise of std S on the executed dx, dy, dz (the recorded action stays clean; default 0)",
     )
     r.add_argument("--overwrite", action="store_true", help="delete a non-empty --out first")
+    r.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue an interrupted recording of the same request: the rollouts kept in OUT.partial/ are replayed, "
+        "not simulated again (--episodes, --workers, --max-attempts may change)",
+    )
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
 
     x = sub.add_parser("expert", help="the scripted expert's own success rate on train layouts (nothing rendered)")
@@ -149,6 +156,7 @@ def main(argv: list[str] | None = None) -> int:
                 overwrite=args.overwrite,
                 progress=not args.no_progress,
                 perturbation=perturbation,
+                resume=args.resume,
             )
         except (ValueError, FileExistsError, RuntimeError) as e:
             print(f"w2vla-sim record: error: {e}", file=sys.stderr)

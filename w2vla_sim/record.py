@@ -30,6 +30,14 @@ delays lean towards small ones (``meta/w2vla_layouts.json`` lists each kept epis
 acts on the current state take a perturbation (``SimEnv.expert_closed_loop``: not gym-aloha's, which replays a
 plan).
 
+**Interrupted recordings continue** (``resume=True``, ``--resume``): every rollout is also kept in
+``<out>.partial/`` as it finishes (a compressed ``.npz`` per env and layout seed: the frames of a kept episode, the
+outcome of a failed or refused one) beside ``run.json``, what the recording was asked for (envs, size, seed,
+tail, perturbation, env options). Run the same command with ``--resume`` and those layouts are replayed from the
+folder instead of simulated again; the dataset is then written from the start, so it is the one an uninterrupted
+run writes. A different request is refused, naming the fields; ``--episodes``, ``--workers`` and
+``--max-attempts`` may change. The folder is deleted once the dataset is complete.
+
 ``workers > 1`` runs episodes in separate processes (spawned, one env each); results are consumed in seed
 order, so the dataset is the same for any worker count. Image size: 128 by default (the tiny preset resizes to
 64 for the VLM and 32 for V-JEPA by exact factors; the 4B preset wants 224, so record at 224 for it).
@@ -37,8 +45,10 @@ order, so the dataset is the same for any worker count. Image size: 128 by defau
 
 from __future__ import annotations
 
+import json
 import logging
 import multiprocessing as mp
+import os
 import shutil
 import sys
 import time
@@ -284,6 +294,81 @@ def _prepare_out(out: Path, overwrite: bool) -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
 
 
+class _EpisodeCache:
+    """The finished rollouts of a recording in ``<out>.partial/`` (module docstring, "Interrupted recordings")."""
+
+    def __init__(self, out: Path, request: dict[str, Any]) -> None:
+        self.root = Path(f"{out}.partial")
+        self.request = request
+        self.replayed = 0
+
+    def exists(self) -> bool:
+        return self.root.is_dir()
+
+    def start(self, resume: bool) -> None:
+        """Check (resume) or reset the folder and write ``run.json``."""
+        meta = self.root / "run.json"
+        if resume and meta.is_file():
+            have = json.loads(meta.read_text())
+            diff = sorted(k for k in set(have) | set(self.request) if have.get(k) != self.request.get(k))
+            if diff:
+                raise ValueError(
+                    f"resume: {self.root} holds a recording made with other {', '.join(diff)} "
+                    f"({', '.join(f'{k}={have.get(k)!r}' for k in diff)}; asked for "
+                    f"{', '.join(f'{k}={self.request.get(k)!r}' for k in diff)}); pass --overwrite to start again"
+                )
+        elif self.root.exists():
+            shutil.rmtree(self.root)
+        self.root.mkdir(parents=True, exist_ok=True)
+        meta.write_text(json.dumps(self.request, indent=1))
+
+    def _path(self, env_name: str, seed: int) -> Path:
+        return self.root / env_name.replace("/", "__") / f"{int(seed)}.npz"
+
+    def has(self, env_name: str, seed: int) -> bool:
+        return self._path(env_name, seed).is_file()
+
+    def get(self, env_name: str, seed: int) -> EpisodeResult | None:
+        path = self._path(env_name, seed)
+        if not path.is_file():
+            return None
+        with np.load(path, allow_pickle=False) as z:
+            meta = json.loads(str(z["__meta__"]))
+            frames = {k: z[k] for k in z.files if k != "__meta__"} if meta["kept"] else None
+        self.replayed += 1
+        return EpisodeResult(
+            seed=int(meta["seed"]),
+            success=bool(meta["success"]),
+            steps=int(meta["steps"]),
+            success_step=meta["success_step"],
+            seconds=float(meta["seconds"]),
+            frames=frames,
+            refused=bool(meta["refused"]),
+            delay=int(meta["delay"]),
+        )
+
+    def put(self, env_name: str, res: EpisodeResult) -> None:
+        path = self._path(env_name, res.seed)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        meta = {
+            "seed": res.seed,
+            "success": res.success,
+            "steps": res.steps,
+            "success_step": res.success_step,
+            "seconds": res.seconds,
+            "refused": res.refused,
+            "delay": res.delay,
+            "kept": res.success and res.frames is not None,
+        }
+        arrays = dict(res.frames) if meta["kept"] and res.frames is not None else {}
+        tmp = path.with_name(path.stem + ".tmp.npz")
+        np.savez_compressed(tmp, __meta__=np.array(json.dumps(meta)), **arrays)
+        os.replace(tmp, path)  # a rollout is in the folder whole or not at all
+
+    def remove(self) -> None:
+        shutil.rmtree(self.root, ignore_errors=True)
+
+
 @dataclass
 class _EnvRun:
     """What one env's recording produced (kept episodes, failed and refused layout seeds, counts)."""
@@ -309,6 +394,7 @@ def _record_env(
     workers: int,
     progress: bool,
     perturbation: Perturbation = NO_PERTURBATION,
+    cache: _EpisodeCache | None = None,
 ) -> _EnvRun:
     """Run ``env``'s expert on ``seeds`` in order until ``episodes`` successes, adding them to ``writer``.
 
@@ -340,13 +426,32 @@ def _record_env(
             log.info("expert failed on layout seed %d (%d steps); skipped", res.seed, res.steps)
         bar.set_postfix(attempts=run.attempts, failed=len(run.failed), s_per_ep=f"{res.seconds:.2f}")
 
+    def cached(s: int) -> bool:
+        return cache is not None and cache.has(spec.name, s)
+
+    def keep(res: EpisodeResult) -> EpisodeResult:
+        if cache is not None:
+            cache.put(spec.name, res)
+        return res
+
+    def replay(s: int) -> EpisodeResult:
+        assert cache is not None
+        res = cache.get(spec.name, s)
+        assert res is not None
+        return res
+
     try:
         if workers == 1:
-            expert = env.make_expert()
+            expert: Expert | None = None
             for s in seeds:
                 if len(run.kept) >= episodes:
                     break
-                consume(run_expert_episode(env, expert, s, tail=tail, perturbation=perturbation))
+                if cached(s):
+                    consume(replay(s))
+                    continue
+                if expert is None:
+                    expert = env.make_expert()
+                consume(keep(run_expert_episode(env, expert, s, tail=tail, perturbation=perturbation)))
         else:
             env.close()
             ctx = mp.get_context("spawn")
@@ -360,9 +465,10 @@ def _record_env(
                     # keep a window of about two episodes per worker in flight, never more than still needed
                     need = episodes - len(run.kept)
                     while submitted < len(seeds) and submitted - nxt < min(2 * workers, max(need, workers)):
-                        pending[submitted] = pool.submit(_worker_run, seeds[submitted], tail)
+                        if not cached(seeds[submitted]):
+                            pending[submitted] = pool.submit(_worker_run, seeds[submitted], tail)
                         submitted += 1
-                    consume(pending.pop(nxt).result())
+                    consume(keep(pending.pop(nxt).result()) if nxt in pending else replay(seeds[nxt]))
                     nxt += 1
                 for f in pending.values():
                     f.cancel()
@@ -389,8 +495,12 @@ def record(
     writer_factory: WriterFactory | None = None,
     env_kwargs: dict[str, Any] | None = None,
     perturbation: Perturbation = NO_PERTURBATION,
+    resume: bool = False,
 ) -> dict[str, Any]:
     """Record ``episodes`` successful expert episodes of ``env_name`` into ``out``; returns the summary dict.
+
+    With ``resume`` an interrupted recording of the same request continues from its ``<out>.partial/`` folder
+    (module docstring); without it, that folder is refused unless ``overwrite``.
 
     ``env_name`` may be several names (same views, image size, state, action and rate, e.g. LIBERO tasks of one
     suite): ``episodes`` each, one env after the other, into one dataset (one task string per episode); the
@@ -401,7 +511,8 @@ def record(
     perturbation when there is one), ``frames``,
     ``seconds`` (wall, start-up and writing included), ``seconds_per_episode`` (wall / attempts),
     ``rollout_seconds_per_episode`` (mean env + expert + render time), ``out``, ``env``,
-    ``size``, ``fps``, ``failed_seeds`` and ``refused_seeds``.
+    ``size``, ``fps``, ``failed_seeds``, ``refused_seeds`` and ``replayed`` (rollouts taken from an interrupted
+    run's folder).
     """
     from w2vla_sim.envs import make_env
 
@@ -422,6 +533,28 @@ def record(
     out = Path(out)
     kwargs = dict(env_kwargs or {}, size=size)
     t_start = time.perf_counter()
+    request = {
+        "env": names,
+        "size": size,
+        "seed": seed,
+        "tail": tail,
+        "exec_delay_max": perturbation.delay_max,
+        "exec_noise": perturbation.noise_std,
+        "env_kwargs": json.loads(json.dumps(env_kwargs or {}, default=repr)),
+    }
+    cache = _EpisodeCache(out, request)
+    if resume and cache.exists():
+        overwrite = True  # `out` holds the interrupted run's partial dataset; it is written again from the start
+    elif cache.exists() and not overwrite:
+        raise FileExistsError(
+            f"record: {cache.root} holds the rollouts of an interrupted recording: pass --resume to continue it or "
+            "--overwrite to start again"
+        )
+    elif resume and out.exists() and (not out.is_dir() or any(out.iterdir())) and not overwrite:
+        raise FileExistsError(
+            f"record: resume: no interrupted recording to continue ({cache.root} does not exist) and {out} is not "
+            "empty (a finished recording?): pass --overwrite to record again"
+        )
     _check_out(out, overwrite)  # before the (slow) env start-up; nothing is deleted until the env is up
 
     seeds = layout_seeds("train", max_attempts, start=seed)
@@ -435,6 +568,7 @@ def record(
             perturbation.check(env)
             if first is None:
                 first = spec
+                cache.start(resume)  # refuses another request before anything is deleted
                 _prepare_out(out, overwrite)
                 factory = writer_factory or default_writer_factory()
                 writer = factory(out, fps=float(spec.fps), features=spec.lerobot_features(),
@@ -460,6 +594,7 @@ def record(
                     workers=workers,
                     progress=progress,
                     perturbation=perturbation,
+                    cache=cache,
                 )
             )
         finally:
@@ -497,6 +632,7 @@ def record(
         extra["episode_env"] = [run.spec.name for run in runs for _ in run.kept]
     write_layouts(out, spec.name if one else ",".join(run.spec.name for run in runs), [r.seed for r in kept],
                   failed, extra=extra)  # fmt: skip
+    cache.remove()  # the dataset is complete
     summary: dict[str, Any] = {
         "episodes": len(kept),
         "successes": len(kept),
@@ -512,6 +648,7 @@ def record(
         "fps": spec.fps,
         "failed_seeds": failed,
         "refused_seeds": refused,
+        "replayed": cache.replayed,
     }
     if not one:
         summary["per_env"] = [

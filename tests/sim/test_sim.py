@@ -244,6 +244,66 @@ def test_record_refuses_non_empty_out(tmp_path):
     assert (tmp_path / "x").read_text() == "keep me"
 
 
+def test_an_interrupted_recording_resumes_without_simulating_its_finished_layouts_again(tmp_path, monkeypatch):
+    """A 50-minute recording killed near its end had to start over. Every rollout is now kept in OUT.partial/ as it
+    finishes; --resume replays those layouts and simulates only the rest, and the dataset is the one an
+    uninterrupted run writes."""
+    import w2vla_sim.record as rec
+
+    env_name, kw = "metaworld/pick-place-v3", {"size": 32, "seed": 0, "tail": 1, "progress": False}
+    StandInWriter.instances.clear()
+    record(env_name, 3, tmp_path / "whole", writer_factory=StandInWriter, **kw)
+    whole = StandInWriter.instances[-1].episodes
+    assert not (tmp_path / "whole.partial").exists()  # removed once the dataset is complete
+
+    real, calls = rec.run_expert_episode, []
+
+    def interrupted(*a, **k):
+        if len(calls) == 2:
+            raise KeyboardInterrupt  # the machine stops during the third rollout
+        calls.append(a[2])
+        return real(*a, **k)
+
+    monkeypatch.setattr(rec, "run_expert_episode", interrupted)
+    out = tmp_path / "ds"
+    with pytest.raises(KeyboardInterrupt):
+        record(env_name, 3, out, writer_factory=StandInWriter, **kw)
+    partial = tmp_path / "ds.partial"
+    assert sorted(p.name for p in partial.rglob("*.npz")) == [f"{s}.npz" for s in sorted(calls)]
+    with pytest.raises(FileExistsError, match="--resume to continue it or --overwrite"):
+        record(env_name, 3, out, writer_factory=StandInWriter, **kw)
+    with pytest.raises(ValueError, match=r"other size \(size=32; asked for size=48\)"):
+        record(env_name, 3, out, writer_factory=StandInWriter, resume=True, **{**kw, "size": 48})
+    assert len(list(partial.rglob("*.npz"))) == 2  # a refused resume deletes nothing
+
+    calls.clear()
+    monkeypatch.setattr(rec, "run_expert_episode", lambda *a, **k: calls.append(a[2]) or real(*a, **k))
+    summary = record(env_name, 3, out, writer_factory=StandInWriter, resume=True, **kw)
+    assert calls == [TRAIN_SEED_BASE + 2] and summary["replayed"] == 2 and summary["episodes"] == 3
+    resumed = StandInWriter.instances[-1].episodes
+    for (a, ta), (b, tb) in zip(whole, resumed, strict=True):
+        assert ta == tb and set(a) == set(b)
+        for k in a:
+            assert a[k].dtype == b[k].dtype and np.array_equal(a[k], b[k]), k
+    assert json.loads((out / "meta" / "w2vla_layouts.json").read_text())["seeds"] == [
+        TRAIN_SEED_BASE + i for i in range(3)
+    ]
+    assert not partial.exists()
+    with pytest.raises(FileExistsError, match="no interrupted recording to continue"):
+        record(env_name, 3, out, writer_factory=StandInWriter, resume=True, **kw)
+
+    # the same with worker processes: replayed layouts are taken in seed order between the workers' results
+    calls.clear()
+    monkeypatch.setattr(rec, "run_expert_episode", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        record(env_name, 3, tmp_path / "w2", writer_factory=StandInWriter, **kw)
+    (tmp_path / "w2.partial" / env_name.replace("/", "__") / f"{TRAIN_SEED_BASE}.npz").unlink()  # a gap first
+    summary = record(env_name, 3, tmp_path / "w2", writer_factory=StandInWriter, resume=True, workers=2, **kw)
+    assert summary["replayed"] == 1 and summary["episodes"] == 3
+    for (a, _), (b, _) in zip(whole, StandInWriter.instances[-1].episodes, strict=True):
+        assert all(np.array_equal(a[k], b[k]) for k in a)
+
+
 def test_cli_record_prints_json_last(tmp_path, monkeypatch, capsys):
     import w2vla_sim.record as rec
     from w2vla_sim.cli import main
