@@ -107,7 +107,7 @@ def test_two_bf16_training_steps_then_a_bf16_served_chunk():
         with torch.autocast("cpu", dtype=torch.bfloat16):
             out = model(batch)
         assert all(bool(torch.isfinite(v)) for v in out.values()), out
-        assert float(out["cot"]) > 0 and float(out["wrist"]) > 0 and float(out["act"]) > 0
+        assert all(out[k].item() > 0 for k in ("cot", "wrist", "act")), out
         out["total"].backward()
         assert all(p.grad is not None and p.grad.dtype == torch.float32 for p in layer.parameters())
         torch.nn.utils.clip_grad_norm_(trainable, 1.0)
