@@ -74,7 +74,11 @@ def _parser() -> argparse.ArgumentParser:
         metavar="S",
         help="Gaussian noise of std S on the executed dx, dy, dz (the recorded action stays clean; default 0)",
     )
-    r.add_argument("--overwrite", action="store_true", help="delete a non-empty --out first")
+    r.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="delete a non-empty --out (and an interrupted run's OUT.partial/) first",
+    )
     r.add_argument(
         "--resume",
         action="store_true",

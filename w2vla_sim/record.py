@@ -36,7 +36,9 @@ outcome of a failed or refused one) beside ``run.json``, what the recording was 
 tail, perturbation, env options). Run the same command with ``--resume`` and those layouts are replayed from the
 folder instead of simulated again; the dataset is then written from the start, so it is the one an uninterrupted
 run writes. A different request is refused, naming the fields; ``--episodes``, ``--workers`` and
-``--max-attempts`` may change. The folder is deleted once the dataset is complete.
+``--max-attempts`` may change. The folder is deleted once every env has its ``--episodes``; a recording that falls
+short keeps it, so ``--resume --max-attempts N`` goes on to more layouts. ``--overwrite`` without ``--resume``
+starts again. Each rollout is written where it ran (a worker process writes its own).
 
 ``workers > 1`` runs episodes in separate processes (spawned, one env each); results are consumed in seed
 order, so the dataset is the same for any worker count. Image size: 128 by default (the tiny preset resizes to
@@ -52,6 +54,7 @@ import os
 import shutil
 import sys
 import time
+import zipfile
 import zlib
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
@@ -263,7 +266,12 @@ def default_writer_factory() -> WriterFactory:
 _WORKER: dict[str, Any] = {}
 
 
-def _worker_init(env_name: str, env_kwargs: dict[str, Any], perturbation: Perturbation = NO_PERTURBATION) -> None:
+def _worker_init(
+    env_name: str,
+    env_kwargs: dict[str, Any],
+    perturbation: Perturbation = NO_PERTURBATION,
+    cache_root: str | None = None,
+) -> None:
     from w2vla_sim.envs import make_env
 
     logging.basicConfig(level=logging.WARNING)
@@ -271,10 +279,15 @@ def _worker_init(env_name: str, env_kwargs: dict[str, Any], perturbation: Pertur
     _WORKER["env"] = env
     _WORKER["expert"] = env.make_expert()
     _WORKER["perturbation"] = perturbation
+    _WORKER["cache_root"] = cache_root
 
 
 def _worker_run(seed: int, tail: int) -> EpisodeResult:
-    return run_expert_episode(_WORKER["env"], _WORKER["expert"], seed, tail=tail, perturbation=_WORKER["perturbation"])
+    env = _WORKER["env"]
+    res = run_expert_episode(env, _WORKER["expert"], seed, tail=tail, perturbation=_WORKER["perturbation"])
+    if _WORKER.get("cache_root"):  # kept here, in parallel and as soon as it finishes, not when the parent gets to it
+        _EpisodeCache.write(Path(_WORKER["cache_root"]), env.spec.name, res)
+    return res
 
 
 def _check_out(out: Path, overwrite: bool) -> None:
@@ -298,72 +311,96 @@ class _EpisodeCache:
     """The finished rollouts of a recording in ``<out>.partial/`` (module docstring, "Interrupted recordings")."""
 
     def __init__(self, out: Path, request: dict[str, Any]) -> None:
-        self.root = Path(f"{out}.partial")
+        out = Path(os.path.abspath(out))
+        self.root = out.with_name(out.name + ".partial")
         self.request = request
         self.replayed = 0
 
     def exists(self) -> bool:
         return self.root.is_dir()
 
-    def start(self, resume: bool) -> None:
-        """Check (resume) or reset the folder and write ``run.json``."""
+    def start(self, resume: bool, overwrite: bool) -> None:
+        """Check the request against ``run.json`` (``resume``), or start an empty folder."""
         meta = self.root / "run.json"
-        if resume and meta.is_file():
-            have = json.loads(meta.read_text())
+        if resume and meta.is_file() and not overwrite:
+            try:
+                have = json.loads(meta.read_text())
+            except ValueError:
+                have = {}
             diff = sorted(k for k in set(have) | set(self.request) if have.get(k) != self.request.get(k))
             if diff:
                 raise ValueError(
                     f"resume: {self.root} holds a recording made with other {', '.join(diff)} "
                     f"({', '.join(f'{k}={have.get(k)!r}' for k in diff)}; asked for "
-                    f"{', '.join(f'{k}={self.request.get(k)!r}' for k in diff)}); pass --overwrite to start again"
+                    f"{', '.join(f'{k}={self.request.get(k)!r}' for k in diff)}); run the command without --resume "
+                    "and with --overwrite to start again"
                 )
-        elif self.root.exists():
+            return
+        if self.root.exists():
             shutil.rmtree(self.root)
-        self.root.mkdir(parents=True, exist_ok=True)
-        meta.write_text(json.dumps(self.request, indent=1))
+        self.root.mkdir(parents=True)
+        tmp = meta.with_name("run.json.tmp")
+        tmp.write_text(json.dumps(self.request, indent=1))
+        os.replace(tmp, meta)
 
-    def _path(self, env_name: str, seed: int) -> Path:
-        return self.root / env_name.replace("/", "__") / f"{int(seed)}.npz"
+    @staticmethod
+    def path(root: Path, env_name: str, seed: int) -> Path:
+        return root / env_name.replace("/", "__") / f"{int(seed)}.npz"
 
     def has(self, env_name: str, seed: int) -> bool:
-        return self._path(env_name, seed).is_file()
+        return self.path(self.root, env_name, seed).is_file()
 
     def get(self, env_name: str, seed: int) -> EpisodeResult | None:
-        path = self._path(env_name, seed)
+        """The cached rollout, or None (a file that does not read is deleted: the layout is simulated again)."""
+        path = self.path(self.root, env_name, seed)
         if not path.is_file():
             return None
-        with np.load(path, allow_pickle=False) as z:
-            meta = json.loads(str(z["__meta__"]))
-            frames = {k: z[k] for k in z.files if k != "__meta__"} if meta["kept"] else None
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                meta = json.loads(str(z["__meta__"]))
+                frames = {k: z[k] for k in z.files if k != "__meta__"} if meta["kept"] else None
+            res = EpisodeResult(
+                seed=int(meta["seed"]),
+                success=bool(meta["success"]),
+                steps=int(meta["steps"]),
+                success_step=meta["success_step"],
+                seconds=float(meta["seconds"]),
+                frames=frames,
+                refused=bool(meta["refused"]),
+                delay=int(meta["delay"]),
+            )
+        except (OSError, ValueError, KeyError, TypeError, zipfile.BadZipFile) as e:
+            log.warning("record: %s does not read (%s); simulating layout %d again", path, e, seed)
+            path.unlink(missing_ok=True)
+            return None
         self.replayed += 1
-        return EpisodeResult(
-            seed=int(meta["seed"]),
-            success=bool(meta["success"]),
-            steps=int(meta["steps"]),
-            success_step=meta["success_step"],
-            seconds=float(meta["seconds"]),
-            frames=frames,
-            refused=bool(meta["refused"]),
-            delay=int(meta["delay"]),
-        )
+        return res
 
-    def put(self, env_name: str, res: EpisodeResult) -> None:
-        path = self._path(env_name, res.seed)
+    @staticmethod
+    def write(root: Path, env_name: str, res: EpisodeResult) -> None:
+        path = _EpisodeCache.path(root, env_name, res.seed)
         path.parent.mkdir(parents=True, exist_ok=True)
+        kept = bool(res.success and res.frames is not None)
         meta = {
-            "seed": res.seed,
-            "success": res.success,
-            "steps": res.steps,
-            "success_step": res.success_step,
-            "seconds": res.seconds,
-            "refused": res.refused,
-            "delay": res.delay,
-            "kept": res.success and res.frames is not None,
+            "seed": int(res.seed),
+            "success": bool(res.success),
+            "steps": int(res.steps),
+            "success_step": None if res.success_step is None else int(res.success_step),
+            "seconds": float(res.seconds),
+            "refused": bool(res.refused),
+            "delay": int(res.delay),
+            "kept": kept,
         }
-        arrays = dict(res.frames) if meta["kept"] and res.frames is not None else {}
+        arrays = dict(res.frames) if kept and res.frames is not None else {}
         tmp = path.with_name(path.stem + ".tmp.npz")
         np.savez_compressed(tmp, __meta__=np.array(json.dumps(meta)), **arrays)
         os.replace(tmp, path)  # a rollout is in the folder whole or not at all
+
+    def put(self, env_name: str, res: EpisodeResult) -> None:
+        self.write(self.root, env_name, res)
+
+    def holds_rollouts(self) -> bool:
+        return self.root.is_dir() and any(self.root.rglob("*.npz"))
 
     def remove(self) -> None:
         shutil.rmtree(self.root, ignore_errors=True)
@@ -434,11 +471,11 @@ def _record_env(
             cache.put(spec.name, res)
         return res
 
-    def replay(s: int) -> EpisodeResult:
+    def replay(s: int, pool: ProcessPoolExecutor) -> EpisodeResult:
         assert cache is not None
         res = cache.get(spec.name, s)
-        assert res is not None
-        return res
+        # a cached file that did not read: simulate the layout now (the worker keeps it)
+        return res if res is not None else pool.submit(_worker_run, s, tail).result()
 
     try:
         if workers == 1:
@@ -446,8 +483,9 @@ def _record_env(
             for s in seeds:
                 if len(run.kept) >= episodes:
                     break
-                if cached(s):
-                    consume(replay(s))
+                res = cache.get(spec.name, s) if cache is not None and cache.has(spec.name, s) else None
+                if res is not None:
+                    consume(res)
                     continue
                 if expert is None:
                     expert = env.make_expert()
@@ -456,7 +494,10 @@ def _record_env(
             env.close()
             ctx = mp.get_context("spawn")
             with ProcessPoolExecutor(
-                max_workers=workers, mp_context=ctx, initializer=_worker_init, initargs=(env_name, kwargs, perturbation)
+                max_workers=workers,
+                mp_context=ctx,
+                initializer=_worker_init,
+                initargs=(env_name, kwargs, perturbation, str(cache.root) if cache is not None else None),
             ) as pool:
                 pending: dict[int, Future[EpisodeResult]] = {}
                 nxt = 0  # index into seeds of the next result to consume, in order
@@ -468,7 +509,7 @@ def _record_env(
                         if not cached(seeds[submitted]):
                             pending[submitted] = pool.submit(_worker_run, seeds[submitted], tail)
                         submitted += 1
-                    consume(keep(pending.pop(nxt).result()) if nxt in pending else replay(seeds[nxt]))
+                    consume(pending.pop(nxt).result() if nxt in pending else replay(seeds[nxt], pool))
                     nxt += 1
                 for f in pending.values():
                     f.cancel()
@@ -509,7 +550,7 @@ def record(
     The summary has ``episodes`` (written), ``successes`` (successful attempts, = episodes), ``attempts``,
     ``success_rate`` (successes / attempts: the expert's own success rate on the layouts it tried, under the
     perturbation when there is one), ``frames``,
-    ``seconds`` (wall, start-up and writing included), ``seconds_per_episode`` (wall / attempts),
+    ``seconds`` (wall, start-up and writing included), ``seconds_per_episode`` (wall / attempts simulated in this run),
     ``rollout_seconds_per_episode`` (mean env + expert + render time), ``out``, ``env``,
     ``size``, ``fps``, ``failed_seeds``, ``refused_seeds`` and ``replayed`` (rollouts taken from an interrupted
     run's folder).
@@ -538,11 +579,12 @@ def record(
         "size": size,
         "seed": seed,
         "tail": tail,
-        "exec_delay_max": perturbation.delay_max,
-        "exec_noise": perturbation.noise_std,
+        "exec_delay_max": int(perturbation.delay_max),
+        "exec_noise": float(perturbation.noise_std),
         "env_kwargs": json.loads(json.dumps(env_kwargs or {}, default=repr)),
     }
     cache = _EpisodeCache(out, request)
+    asked_overwrite = overwrite
     if resume and cache.exists():
         overwrite = True  # `out` holds the interrupted run's partial dataset; it is written again from the start
     elif cache.exists() and not overwrite:
@@ -561,45 +603,50 @@ def record(
     runs: list[_EnvRun] = []
     writer: Any = None
     first: EnvSpec | None = None
-    for name in names:
-        env = make_env(name, **kwargs)  # the spec; also the in-process env when workers == 1
-        try:
-            spec: EnvSpec = env.spec
-            perturbation.check(env)
-            if first is None:
-                first = spec
-                cache.start(resume)  # refuses another request before anything is deleted
-                _prepare_out(out, overwrite)
-                factory = writer_factory or default_writer_factory()
-                writer = factory(out, fps=float(spec.fps), features=spec.lerobot_features(),
-                                 robot_type=spec.robot_type, use_videos=False)  # fmt: skip
-            elif (spec.lerobot_features(), spec.fps, spec.robot_type) != (
-                first.lerobot_features(),
-                first.fps,
-                first.robot_type,
-            ):
-                raise ValueError(
-                    f"env: {spec.name} does not fit one dataset with {first.name} (expected the same views, image "
-                    f"size, state, action, fps and robot type)"
+    try:
+        for name in names:
+            env = make_env(name, **kwargs)  # the spec; also the in-process env when workers == 1
+            try:
+                spec: EnvSpec = env.spec
+                perturbation.check(env)
+                if first is None:
+                    first = spec
+                    cache.start(resume, asked_overwrite)  # refuses another request before anything is deleted
+                    _prepare_out(out, overwrite)
+                    factory = writer_factory or default_writer_factory()
+                    writer = factory(out, fps=float(spec.fps), features=spec.lerobot_features(),
+                                     robot_type=spec.robot_type, use_videos=False)  # fmt: skip
+                elif (spec.lerobot_features(), spec.fps, spec.robot_type) != (
+                    first.lerobot_features(),
+                    first.fps,
+                    first.robot_type,
+                ):
+                    raise ValueError(
+                        f"env: {spec.name} does not fit one dataset with {first.name} (expected the same views, image "
+                        f"size, state, action, fps and robot type)"
+                    )
+                runs.append(
+                    _record_env(
+                        env,
+                        name,
+                        kwargs,
+                        writer,
+                        episodes,
+                        seeds,
+                        tail=tail,
+                        workers=workers,
+                        progress=progress,
+                        perturbation=perturbation,
+                        cache=cache,
+                    )
                 )
-            runs.append(
-                _record_env(
-                    env,
-                    name,
-                    kwargs,
-                    writer,
-                    episodes,
-                    seeds,
-                    tail=tail,
-                    workers=workers,
-                    progress=progress,
-                    perturbation=perturbation,
-                    cache=cache,
-                )
-            )
-        finally:
-            if workers == 1:
-                env.close()
+            finally:
+                if workers == 1:
+                    env.close()
+    except BaseException:
+        if not cache.holds_rollouts():  # nothing to resume from: leave no folder that would refuse the next run
+            cache.remove()
+        raise
     assert first is not None and writer is not None
     writer.finalize()
 
@@ -632,7 +679,12 @@ def record(
         extra["episode_env"] = [run.spec.name for run in runs for _ in run.kept]
     write_layouts(out, spec.name if one else ",".join(run.spec.name for run in runs), [r.seed for r in kept],
                   failed, extra=extra)  # fmt: skip
-    cache.remove()  # the dataset is complete
+    short = [run.spec.name for run in runs if len(run.kept) < episodes]
+    if short:  # kept: `--resume --max-attempts N` continues with more layouts instead of simulating these again
+        log.warning("record: %s kept for --resume --max-attempts N (too few episodes of %s)", cache.root,
+                    ", ".join(short))  # fmt: skip
+    else:
+        cache.remove()  # the dataset is complete
     summary: dict[str, Any] = {
         "episodes": len(kept),
         "successes": len(kept),
@@ -640,7 +692,7 @@ def record(
         "success_rate": round(len(kept) / max(attempts, 1), 4),
         "frames": frames_total,
         "seconds": round(seconds, 2),
-        "seconds_per_episode": round(seconds / max(attempts, 1), 3),
+        "seconds_per_episode": round(seconds / max(attempts - cache.replayed, 1), 3),  # simulated ones
         "rollout_seconds_per_episode": round(float(np.mean(rollout_seconds)) if rollout_seconds else 0.0, 3),
         "out": str(out),
         "env": spec.name if one else [run.spec.name for run in runs],

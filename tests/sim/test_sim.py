@@ -299,9 +299,25 @@ def test_an_interrupted_recording_resumes_without_simulating_its_finished_layout
         record(env_name, 3, tmp_path / "w2", writer_factory=StandInWriter, **kw)
     (tmp_path / "w2.partial" / env_name.replace("/", "__") / f"{TRAIN_SEED_BASE}.npz").unlink()  # a gap first
     summary = record(env_name, 3, tmp_path / "w2", writer_factory=StandInWriter, resume=True, workers=2, **kw)
-    assert summary["replayed"] == 1 and summary["episodes"] == 3
+    assert summary["replayed"] == 1 and summary["episodes"] == 3 and not (tmp_path / "w2.partial").exists()
     for (a, _), (b, _) in zip(whole, StandInWriter.instances[-1].episodes, strict=True):
         assert all(np.array_equal(a[k], b[k]) for k in a)
+
+    # A recording that falls short keeps its rollouts (a failed layout too), so more attempts go on from them.
+    def second_fails(*a, **k):
+        res = real(*a, **k)
+        return dataclasses.replace(res, success=False) if a[2] == TRAIN_SEED_BASE + 1 else res
+
+    monkeypatch.setattr(rec, "run_expert_episode", second_fails)
+    short = record(env_name, 2, tmp_path / "s", writer_factory=StandInWriter, max_attempts=2, **kw)
+    assert short["episodes"] == 1 and short["failed_seeds"] == [TRAIN_SEED_BASE + 1]
+    assert (tmp_path / "s.partial").is_dir()
+    calls.clear()
+    monkeypatch.setattr(rec, "run_expert_episode", lambda *a, **k: calls.append(a[2]) or real(*a, **k))
+    more = record(env_name, 2, tmp_path / "s", writer_factory=StandInWriter, max_attempts=3, resume=True, **kw)
+    assert calls == [TRAIN_SEED_BASE + 2] and more["replayed"] == 2
+    assert more["episodes"] == 2 and more["failed_seeds"] == [TRAIN_SEED_BASE + 1] and more["attempts"] == 3
+    assert not (tmp_path / "s.partial").exists()
 
 
 def test_cli_record_prints_json_last(tmp_path, monkeypatch, capsys):
