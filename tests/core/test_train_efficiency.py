@@ -125,14 +125,14 @@ def test_training_forward_encodes_history_and_future_in_one_call():
         wrist = model.wrist_loss(enc.predicted, batch.wrist_future, batch.wrist_weight)
     assert calls.n == 2
     lam = model.cfg.loss.lambda_wrist
-    assert float(out["act"].detach()) == pytest.approx(float(act.detach()), rel=1e-6)
-    assert float(out["wrist"]) == pytest.approx(float(wrist), rel=1e-6)
-    assert float(out["total"].detach()) == pytest.approx(float((act + lam * wrist).detach()), rel=1e-6)
+    assert out["act"].item() == pytest.approx(act.item(), rel=1e-6)
+    assert out["wrist"].item() == pytest.approx(wrist.item(), rel=1e-6)
+    assert out["total"].item() == pytest.approx((act + lam * wrist).item(), rel=1e-6)
 
     # With the wrist loss off the future is not encoded at all.
     off = W2VLA(dataclasses.replace(model.cfg, loss=dataclasses.replace(model.cfg.loss, lambda_wrist=0.0)))
     with _EncoderCalls() as calls:
-        assert float(off(batch)["wrist"]) == 0.0
+        assert off(batch)["wrist"].item() == 0.0
     assert calls.n == 1
 
 
