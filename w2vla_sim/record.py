@@ -290,14 +290,19 @@ def _worker_run(seed: int, tail: int) -> EpisodeResult:
     return res
 
 
+def _non_empty(out: Path) -> bool:
+    """A file, or a folder with anything in it: something a recording would replace."""
+    return out.exists() and (not out.is_dir() or any(out.iterdir()))
+
+
 def _check_out(out: Path, overwrite: bool) -> None:
-    if out.exists() and (not out.is_dir() or any(out.iterdir())) and not overwrite:
+    if _non_empty(out) and not overwrite:
         raise FileExistsError(f"record: output {out} exists and is not empty (pass overwrite=True / --overwrite)")
 
 
 def _prepare_out(out: Path, overwrite: bool) -> None:
     _check_out(out, overwrite)
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+    if _non_empty(out):
         if out.is_dir():
             shutil.rmtree(out)
         else:
@@ -483,7 +488,7 @@ def _record_env(
             for s in seeds:
                 if len(run.kept) >= episodes:
                     break
-                res = cache.get(spec.name, s) if cache is not None and cache.has(spec.name, s) else None
+                res = cache.get(spec.name, s) if cache is not None else None
                 if res is not None:
                     consume(res)
                     continue
@@ -592,7 +597,7 @@ def record(
             f"record: {cache.root} holds the rollouts of an interrupted recording: pass --resume to continue it or "
             "--overwrite to start again"
         )
-    elif resume and out.exists() and (not out.is_dir() or any(out.iterdir())) and not overwrite:
+    elif resume and _non_empty(out) and not overwrite:
         raise FileExistsError(
             f"record: resume: no interrupted recording to continue ({cache.root} does not exist) and {out} is not "
             "empty (a finished recording?): pass --overwrite to record again"
