@@ -130,12 +130,12 @@ def test_cot_loss_in_and_out_of_autocast(masters):
         auto = model.vlm.cot_loss(enc.hidden, enc.prompt)
     assert plain.dtype == auto.dtype == torch.float32
     tol = 0.05 if not masters else 1e-4  # bf16 logits (stored bf16 head) vs float64
-    assert float(plain) == pytest.approx(ref, rel=tol)
-    assert float(auto) == pytest.approx(ref, rel=0.05)  # autocast: bf16 matmul
+    assert plain.item() == pytest.approx(ref, rel=tol)
+    assert auto.item() == pytest.approx(ref, rel=0.05)  # autocast: bf16 matmul
     # The whole training forward, both ways, and its gradient reaches the LM head.
     out = model(batch, generator=torch.Generator().manual_seed(0))
     with torch.autocast("cpu", dtype=torch.bfloat16):
         out_auto = model(batch, generator=torch.Generator().manual_seed(0))
-    assert torch.isfinite(out["cot"]) and torch.isfinite(out_auto["cot"]) and float(out["cot"]) > 0
+    assert torch.isfinite(out["cot"]) and torch.isfinite(out_auto["cot"]) and out["cot"].item() > 0
     out_auto["total"].backward()
     assert model.vlm.qwen.lm_head.weight.grad is not None

@@ -84,6 +84,7 @@ def tensor(shape, data: bytes = b"", dtype: str = "uint8") -> dict:
 
 
 # ----------------------------------------------------------------------------------------------- 1. image bombs
+@pytest.mark.filterwarnings("ignore::PIL.Image.DecompressionBombWarning")  # Pillow's, on reading the bomb's header
 def test_png_bomb_is_refused_from_its_header_before_decoding(client, monkeypatch):
     """13000 x 13000 1-bit PNG, 20 KB (Pillow's own bomb check stops only above 2 x 89.5 M pixels): before, it was
     decoded in full on the event loop (1.8 GB, 2-7 s, /healthz blocked) and then refused for its shape. A spy on
