@@ -24,6 +24,9 @@ What the adapter fixes (Meta-World 3.1.1, ``Farama-Foundation/Metaworld``; each 
 - **State / action.** ``state`` = ``obs[0:4]`` (hand xyz in m, gripper opening in [0, 1]); action 4-D
   ``[dx, dy, dz, grip]`` in [-1, 1] (1.0 is about 1 cm per step; grip +1 closes, -1 opens), clipped here.
 - **Rate.** 80 Hz (frame_skip 5 x 0.0025 s), reported as ``spec.fps``. Success is ``info["success"]``.
+- **The first frame.** ``reset`` places the goal marker (a site) after the env's last forward pass, so a frame
+  rendered straight after it drew the marker where an earlier layout had it (one frame per episode: the first
+  step's forward pass moves it). ``reset`` recomputes the kinematics before rendering.
 """
 
 from __future__ import annotations
@@ -33,6 +36,7 @@ import pickle
 import warnings
 from typing import Any
 
+import mujoco
 import numpy as np
 
 from w2vla_sim.base import EnvSpec, Expert, Observation, SimEnv, StepResult
@@ -183,6 +187,10 @@ class MetaWorldEnv(SimEnv):
             raise ValueError(f"seed: expected a layout seed >= 0, got {seed}")
         self._env.seed(seed)
         raw, _ = self._env.reset()
+        # Meta-World moves the goal marker (model.site_pos) after its last forward pass, so without this the first
+        # frame draws the goal where an earlier layout had it; kinematics updates every site and body pose the
+        # renderer reads and changes no state (the physics is the same).
+        mujoco.mj_kinematics(self._env.model, self._env.data)
         self._raw = raw
         self._steps = 0
         self._seed = seed

@@ -421,3 +421,19 @@ def test_record_cli_names_a_bad_perturbation_flag(tmp_path, capsys):
     assert rc == 2
     err = capsys.readouterr().err
     assert "exec_delay_max" in err and "-1" in err and "Traceback" not in err
+
+
+def test_first_frame_draws_the_goal_where_the_layout_puts_it():
+    # Meta-World sets the goal site after its last forward pass: the reset frame showed the marker at an earlier
+    # layout's goal (pick-place layout 0: (-0.10, 0.88, 0.28) against its goal (0.09, 0.88, 0.05)).
+    e = MetaWorldEnv("pick-place-v3", size=SIZE)
+    try:
+        model, data = e.unwrapped.model, e.unwrapped.data
+        goal = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "goal")
+        for seed in [*eval_seeds(2), layout_seed("train", 0)]:
+            first = e.reset(seed)
+            np.testing.assert_allclose(data.site_xpos[goal], e.unwrapped._target_pos, atol=1e-9)
+            mujoco.mj_forward(model, data)  # every derived quantity recomputed, the state unchanged: the same frame
+            np.testing.assert_array_equal(first["images"]["main"], e.render()["main"])
+    finally:
+        e.close()
