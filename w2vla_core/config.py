@@ -17,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import json
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -268,6 +269,10 @@ class ActionHeadConfig:
     num_timestep_buckets: int = 1000
     # Euler steps at inference (default 4).
     num_inference_steps: int = 4
+    # Scale of the chunk the Euler integration starts from at inference: a_0 = s * N(0, I). 1 = the paper's and
+    # starVLA's sampling; 0 = the same chunk for the same observation (the flow from the zero chunk). Training is
+    # unaffected. Serving can override it (`ServerConfig.noise_scale`, `w2vla-serve --noise-scale`).
+    inference_noise_scale: float = 1.0
     # Copies of each sample with fresh noise/tau in the action loss (official and starVLA: 8; docs/official/model.md).
     repeated_diffusion_steps: int = 8
     # Training-time action conditioning: each training chunk starts with d ~ U{0..prefix_max_delay} clean
@@ -316,6 +321,12 @@ class ActionHeadConfig:
             ">= 0" if on else "0 while prefix_max_delay is 0",
         )
         _check(0.0 < self.noise_s <= 1.0, "action_head.noise_s", self.noise_s, "in (0, 1]")
+        _check(
+            math.isfinite(self.inference_noise_scale) and self.inference_noise_scale >= 0.0,
+            "action_head.inference_noise_scale",
+            self.inference_noise_scale,
+            "a finite number >= 0",
+        )
         _check(
             self.repeated_diffusion_steps >= 1,
             "action_head.repeated_diffusion_steps",

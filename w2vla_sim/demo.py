@@ -84,6 +84,13 @@ def build_parser() -> argparse.ArgumentParser:
         "episode in its own session (--session-prefix, default w2vla-demo): with --latency-ms the whole run "
         "repeats exactly (default: fresh noise every run)",
     )
+    p.add_argument(
+        "--noise-scale",
+        type=float,
+        default=None,
+        help="scale of the in-process server's initial flow noise (w2vla-serve --noise-scale; default: the "
+        "checkpoint's action_head.inference_noise_scale, 0 for the bundled one)",
+    )
     add_eval_arguments(p, episodes=DEFAULT_EPISODES)
     p.add_argument("--log-level", default="WARNING")
     return p
@@ -103,6 +110,10 @@ def run(args: argparse.Namespace) -> dict:
     from w2vla_sim.eval import config_from_args, evaluate
 
     cfg = config_from_args(args)
+    if args.noise_scale is not None and args.server:
+        raise ValueError(
+            "--noise-scale: sets the in-process server's; start a running one with w2vla-serve --noise-scale"
+        )
     if args.seed is not None and args.server:
         raise ValueError(
             "--seed: seeds the in-process server; for a running one, start it with w2vla-serve --seed N and "
@@ -135,7 +146,9 @@ def run(args: argparse.Namespace) -> dict:
             f"{torch.get_num_threads()} torch thread(s))"
         )
     with (
-        start_server(ckpt=ckpt, transports=("grpc",), device=args.device, seed=args.seed) as srv,
+        start_server(
+            ckpt=ckpt, transports=("grpc",), device=args.device, seed=args.seed, noise_scale=args.noise_scale
+        ) as srv,
         W2VLAClient(srv.grpc_address, "grpc", timeout_s=30.0) as client,
     ):
         client.connect()
@@ -144,6 +157,7 @@ def run(args: argparse.Namespace) -> dict:
     summary["server"] = "in-process w2vla_server (gRPC, 127.0.0.1)"
     summary["server_threads"] = torch.get_num_threads()
     summary["server_seed"] = args.seed
+    summary["noise_scale"] = srv.engine.noise_scale
     summary["session_prefix"] = cfg.session_prefix or None
     return _with_priority(summary)
 

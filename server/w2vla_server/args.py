@@ -76,6 +76,12 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--preset", default="tiny", help="preset used without --ckpt (default: tiny)")
     m.add_argument("--device", default="auto", help="torch device: auto (cuda if available), cpu, cuda, cuda:1")
     m.add_argument("--num-steps", type=int, help="Euler steps of the action head (default: the checkpoint's)")
+    m.add_argument(
+        "--noise-scale",
+        type=float,
+        help="scale of the action head's initial noise: 0 = the same chunk for the same observation, 1 = the paper's "
+        "sampling (default: the checkpoint's action_head.inference_noise_scale)",
+    )
     m.add_argument("--model-id", default="", help="model id reported in Metadata")
     m.add_argument("--seed", type=int, help="derive each request's noise from (seed, session, step): reproducible")
     m.add_argument("--no-warmup", action="store_true", help="skip the warm-up forwards")
@@ -432,6 +438,7 @@ def config_from_args(a: argparse.Namespace) -> ServerConfig:
         recreate_sessions=a.recreate_sessions,
         token=a.token or None,
         num_steps=a.num_steps,
+        noise_scale=a.noise_scale,
         seed=a.seed,
         warmup=not a.no_warmup,
         max_message_bytes=int(a.max_message_mb * 2**20),

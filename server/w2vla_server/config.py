@@ -142,6 +142,9 @@ class ServerConfig:
     tls_key: str | None = None
     # Euler steps of the flow-matching head; None = the checkpoint's `action_head.num_inference_steps`.
     num_steps: int | None = None
+    # Scale of the initial flow noise (a_0 = s * N(0, I)); None = the checkpoint's `action_head.inference_noise_scale`
+    # (1 unless the checkpoint sets it; the bundled one sets 0: the same chunk for the same observation).
+    noise_scale: float | None = None
     # Base seed: when set, each request's noise is derived from (seed, session id, step), so replies are
     # reproducible (tests); None = fresh noise per request.
     seed: int | None = None
@@ -290,6 +293,15 @@ class ServerConfig:
             "num_steps",
             self.num_steps,
             "None or an int >= 1",
+        )
+        _check(
+            self.noise_scale is None
+            or (
+                isinstance(self.noise_scale, (int, float)) and math.isfinite(self.noise_scale) and self.noise_scale >= 0
+            ),
+            "noise_scale",
+            self.noise_scale,
+            "None or a finite number >= 0",
         )
         _check(self.max_message_bytes >= 1024, "max_message_bytes", self.max_message_bytes, ">= 1024")
         _check(self.max_instruction_bytes >= 1, "max_instruction_bytes", self.max_instruction_bytes, ">= 1")

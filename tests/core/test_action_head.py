@@ -323,6 +323,36 @@ def test_seeded_sample_is_deterministic() -> None:
     assert head.sample(ctx, mask, noise=noise, enable_grad=True).requires_grad
 
 
+def test_inference_noise_scale_scales_the_starting_chunk() -> None:
+    torch.manual_seed(0)
+    cfg = tiny_cfg()
+    head = FlowMatchingActionHead(cfg, CTX).eval()
+    ctx, mask = make_context(2)
+    state = torch.randn(2, cfg.state_dim)
+    g = lambda s: torch.Generator().manual_seed(s)  # noqa: E731
+    shape = (2, cfg.action_horizon, cfg.action_dim)
+    # 1 (the default, the paper's sampling): a_0 is the generator's N(0, I) draw, bit for bit
+    assert cfg.inference_noise_scale == 1.0
+    drawn = head.sample(ctx, mask, state=state, generator=g(5))
+    assert torch.equal(drawn, head.sample(ctx, mask, state=state, noise=torch.randn(shape, generator=g(5))))
+    # 0: every generator gives the flow from the zero chunk
+    zero = FlowMatchingActionHead(dataclasses.replace(cfg, inference_noise_scale=0.0), CTX).eval()
+    zero.load_state_dict(head.state_dict())
+    z5, z6 = (zero.sample(ctx, mask, state=state, generator=g(s)) for s in (5, 6))
+    assert torch.equal(z5, z6) and not torch.equal(z5, drawn)
+    assert torch.equal(z5, head.sample(ctx, mask, state=state, noise=torch.zeros(shape)))
+    # 0.5: half the draw; an explicit `noise` is a_0 as given, whatever the scale
+    half = FlowMatchingActionHead(dataclasses.replace(cfg, inference_noise_scale=0.5), CTX).eval()
+    half.load_state_dict(head.state_dict())
+    h5 = half.sample(ctx, mask, state=state, generator=g(5))
+    torch.testing.assert_close(h5, head.sample(ctx, mask, state=state, noise=0.5 * torch.randn(shape, generator=g(5))))
+    n = torch.randn(shape, generator=g(7))
+    assert torch.equal(half.sample(ctx, mask, state=state, noise=n), head.sample(ctx, mask, state=state, noise=n))
+    for bad in (-0.1, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="action_head.inference_noise_scale"):
+            tiny_cfg(inference_noise_scale=bad)
+
+
 def test_loss_is_seeded() -> None:
     torch.manual_seed(0)
     cfg = tiny_cfg()

@@ -358,3 +358,29 @@ def test_chunk_future_wait_done_wakes_on_every_way_of_finishing():
     assert g.wait_done(0) and isinstance(g.exception(0), ValueError)
     h = _ChunkFuture("r", "s")
     assert h.cancel() and h.wait_done(0)
+
+
+def test_noise_scale_zero_gives_the_same_chunk_for_the_same_observation(ckpt):
+    assert ckpt.model.cfg.action_head.inference_noise_scale == 1.0
+
+    def two_sessions(cfg: ServerConfig) -> tuple[Engine, list[np.ndarray]]:
+        eng = Engine(ckpt, cfg).start()  # no seed: fresh noise for every request
+        try:
+            md, out = eng.metadata, []
+            for _ in range(2):
+                sid = eng.create_session().session_id
+                for t in range(2):
+                    chunk = eng.act(dataclasses.replace(make_observation(md, sid, t, seed=300 + t), session_id=sid))
+                out.append(chunk.actions)
+            return eng, out
+        finally:
+            eng.close()
+
+    eng, (a, b) = two_sessions(ServerConfig(max_batch=1))
+    assert eng.noise_scale == 1.0 and not np.array_equal(a, b)  # the checkpoint's scale: fresh noise, new chunk
+    eng, (a, b) = two_sessions(ServerConfig(max_batch=1, noise_scale=0.0))
+    assert eng.noise_scale == 0.0
+    np.testing.assert_array_equal(a, b)
+    for bad in (-1.0, float("nan")):
+        with pytest.raises(ValueError, match="noise_scale"):
+            ServerConfig(noise_scale=bad)

@@ -145,6 +145,11 @@ def test_argument_handling():
     assert cli.main(["--no-grpc", "--no-http"]) == 2
     with pytest.raises(SystemExit):
         cli_args.build_parser().parse_args(["--grpc-port", "70000"])
+    assert d.noise_scale is None  # the checkpoint's action_head.inference_noise_scale
+    parse = cli_args.build_parser().parse_args
+    assert cli_args.config_from_args(parse(["--device", "cpu", "--noise-scale", "0"])).noise_scale == 0.0
+    with pytest.raises(ValueError, match="noise_scale"):
+        cli_args.config_from_args(parse(["--device", "cpu", "--noise-scale", "-1"]))
 
 
 def test_no_ckpt_falls_back_to_random_preset_with_a_warning(caplog, monkeypatch):

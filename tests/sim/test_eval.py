@@ -191,6 +191,28 @@ def test_the_bundled_checkpoint_solves_fresh_layouts(server):
 
 
 @needs_ckpt
+def test_the_bundled_checkpoint_serves_the_same_chunk_for_the_same_observation(server):
+    """Its config starts the flow from the zero chunk (action_head.inference_noise_scale 0; docs/demo.md has the
+    measurement): without a server seed, two sessions sent the same frames get the same chunks."""
+    import dataclasses
+
+    import numpy as np
+
+    from w2vla_server.testing import make_observation
+
+    eng = server.engine
+    assert eng.noise_scale == 0.0 and eng.model.cfg.action_head.inference_noise_scale == 0.0
+    chunks = []
+    for _ in range(2):
+        sid = eng.create_session().session_id
+        for t in range(2):
+            obs = dataclasses.replace(make_observation(eng.metadata, sid, t, seed=40 + t), session_id=sid)
+            chunk = eng.act(obs)
+        chunks.append(chunk.actions)
+    np.testing.assert_array_equal(chunks[0], chunks[1])
+
+
+@needs_ckpt
 def test_every_frame_reaches_the_server_once_in_order(server):
     """client.step counts the observations the server accepted: one per env step (request or observe_only)."""
     from w2vla_client import W2VLAClient

@@ -408,10 +408,11 @@ class FlowMatchingActionHead(nn.Module):
     ) -> torch.Tensor:
         """Euler integration of the learned velocity from tau = 0 (noise) to tau = 1 (data). Returns (B, H, A).
 
-        ``a_0 = noise`` (B, H, A) or N(0, I) from ``generator``; ``a <- a + (1/N) v(a, int(i/N * buckets))`` for
-        ``i = 0..N-1``, ``N = num_steps`` (default ``cfg.num_inference_steps``), accumulated in float32 (the result is
-        float32). Runs under ``torch.no_grad`` unless ``enable_grad=True``; the compiled loop (`compile_sampler`)
-        without. Dropout follows the module's train/eval mode (call ``eval()`` first).
+        ``a_0 = noise`` (B, H, A) or ``cfg.inference_noise_scale`` * N(0, I) from ``generator``;
+        ``a <- a + (1/N) v(a, int(i/N * buckets))`` for ``i = 0..N-1``, ``N = num_steps`` (default
+        ``cfg.num_inference_steps``), accumulated in float32 (the result is float32). Runs under ``torch.no_grad``
+        unless ``enable_grad=True``; the compiled loop (`compile_sampler`) without. Dropout follows the module's
+        train/eval mode (call ``eval()`` first).
         """
         b = self._check_context(context, context_mask)
         n, a = self._start(b, context.device, num_steps, noise, generator)
@@ -432,8 +433,8 @@ class FlowMatchingActionHead(nn.Module):
         generator: torch.Generator | None,
     ) -> tuple[int, torch.Tensor]:
         """The Euler step count (``num_steps`` checked, default ``cfg.num_inference_steps``) and the chunk at tau = 0:
-        ``noise`` (checked) or N(0, I) from ``generator``, (b, H, A) float32 whatever the weights' dtype (the
-        integration state keeps float32 precision)."""
+        ``noise`` (checked, as given) or ``cfg.inference_noise_scale`` * N(0, I) from ``generator``, (b, H, A)
+        float32 whatever the weights' dtype (the integration state keeps float32 precision)."""
         n = self.cfg.num_inference_steps if num_steps is None else num_steps
         if not isinstance(n, int) or isinstance(n, bool) or n < 1:
             raise ValueError(f"num_steps: expected an int >= 1, got {num_steps!r}")
@@ -442,7 +443,9 @@ class FlowMatchingActionHead(nn.Module):
             return n, noise.to(device=device, dtype=torch.float32)
         gdev = _draw_device(generator, device)
         shape = (b, self.cfg.action_horizon, self.cfg.action_dim)
-        return n, torch.randn(shape, generator=generator, device=gdev, dtype=torch.float32).to(device)
+        a = torch.randn(shape, generator=generator, device=gdev, dtype=torch.float32).to(device)
+        scale = self.cfg.inference_noise_scale
+        return n, a if scale == 1.0 else a * scale
 
     def _euler(
         self,

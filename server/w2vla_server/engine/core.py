@@ -37,7 +37,9 @@ exceptions are logged with their traceback under the request id; callers only ev
 `w2vla_client.errors` classes.
 
 Noise: with `ServerConfig.seed` set, a request's initial noise is `request_noise(request_seed(seed, session_id,
-step), H, A)`, independent of which batch it lands in, so a test can recompute any reply in process.
+step), H, A)`, independent of which batch it lands in, so a test can recompute any reply in process. Either way it
+is scaled by `noise_scale` (`ServerConfig.noise_scale`, else the checkpoint's `action_head.inference_noise_scale`):
+at 0 every request starts from the zero chunk, so the same observation and history give the same chunk.
 """
 
 from __future__ import annotations
@@ -280,6 +282,7 @@ class Engine:
                 f"normalizers['action']: expected dim {ah.action_dim} (model action_dim), got {self.action_norm.dim}"
             )
         self.num_steps = cfg.num_steps or ah.num_inference_steps
+        self.noise_scale = float(ah.inference_noise_scale if cfg.noise_scale is None else cfg.noise_scale)
         self.preprocessor = Preprocessor(
             mc, norms, max_instruction_bytes=cfg.max_instruction_bytes, max_image_side=cfg.max_image_side
         )
@@ -783,6 +786,8 @@ class Engine:
         noise = None
         if self.cfg.seed is not None:
             noise = request_noise(request_seed(self.cfg.seed, sid, obs.step), self.horizon, self.action_dim)
+            if self.noise_scale != 1.0:
+                noise = noise * self.noise_scale
         return _Request(
             request_id=rid,
             session_id=sid,
@@ -823,11 +828,12 @@ class Engine:
         self._set_state(READY)
         self._ready_event.set()
         logger.info(
-            "engine ready on %s (model %s, %s, %d Euler steps, max batch %d, max wait %.1f ms%s)",
+            "engine ready on %s (model %s, %s, %d Euler steps, noise scale %g, max batch %d, max wait %.1f ms%s)",
             self.device,
             self._metadata.model_id,
             self.precision,
             self.num_steps,
+            self.noise_scale,
             self.cfg.max_batch,
             self.cfg.max_wait_ms,
             "" if self.warmup_s is None else f", warm-up {self.warmup_s:.2f} s",
@@ -908,7 +914,7 @@ class Engine:
                 [
                     r.noise
                     if r.noise is not None
-                    else torch.randn((self.horizon, self.action_dim), generator=self._gen)
+                    else torch.randn((self.horizon, self.action_dim), generator=self._gen) * self.noise_scale
                     for r in reqs
                 ]
             )
