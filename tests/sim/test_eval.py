@@ -255,7 +255,8 @@ def test_a_seeded_server_and_per_layout_sessions_repeat_an_episode_exactly():
     os.urandom, and even a seeded server keys the noise on the session id, which each run's client got fresh from
     the server. With a session per layout (EvalConfig.session_prefix; w2vla-demo --seed sets it and the server's
     seed), a new client (a new run) plays an episode at a fixed latency again action for action; another prefix
-    changes the noise, so the equality is not an artefact of a noise-free model."""
+    changes the noise, so the equality is not an artefact of a noise-free model (the server samples from N(0, I),
+    noise_scale 1: the bundled checkpoint's own config starts from the zero chunk)."""
     import torch
 
     from w2vla_client import W2VLAClient
@@ -268,7 +269,7 @@ def test_a_seeded_server_and_per_layout_sessions_repeat_an_episode_exactly():
     played = {}
     runs = (("first", "repeat"), ("again", "repeat"), ("other", "other"), ("unnamed", ""), ("unnamed again", ""))
     try:
-        with start_server(ckpt=ASSET, transports=("grpc",), seed=5) as srv:
+        with start_server(ckpt=ASSET, transports=("grpc",), seed=5, noise_scale=1.0) as srv:
             for run, prefix in runs:
                 cfg = ev.EvalConfig(episodes=1, max_steps=40, latency_s=0.02, session_prefix=prefix)
                 env.actions = []
