@@ -301,12 +301,17 @@ def test_velocity_is_differentiable_wrt_x() -> None:
     assert x.grad is not None and x.grad.abs().sum() > 0
 
 
-def test_seeded_sample_is_deterministic() -> None:
+def _eval_head_and_inputs(b: int):
+    """A seeded tiny head in eval mode, its config, and a context, mask and state for `b` samples."""
     torch.manual_seed(0)
     cfg = tiny_cfg()
     head = FlowMatchingActionHead(cfg, CTX).eval()
-    ctx, mask = make_context(3)
-    state = torch.randn(3, cfg.state_dim)
+    ctx, mask = make_context(b)
+    return head, cfg, ctx, mask, torch.randn(b, cfg.state_dim)
+
+
+def test_seeded_sample_is_deterministic() -> None:
+    head, cfg, ctx, mask, state = _eval_head_and_inputs(3)
     a = head.sample(ctx, mask, state=state, generator=torch.Generator().manual_seed(5))
     b = head.sample(ctx, mask, state=state, generator=torch.Generator().manual_seed(5))
     c = head.sample(ctx, mask, state=state, generator=torch.Generator().manual_seed(6))
@@ -324,11 +329,7 @@ def test_seeded_sample_is_deterministic() -> None:
 
 
 def test_inference_noise_scale_scales_the_starting_chunk() -> None:
-    torch.manual_seed(0)
-    cfg = tiny_cfg()
-    head = FlowMatchingActionHead(cfg, CTX).eval()
-    ctx, mask = make_context(2)
-    state = torch.randn(2, cfg.state_dim)
+    head, cfg, ctx, mask, state = _eval_head_and_inputs(2)
     g = lambda s: torch.Generator().manual_seed(s)  # noqa: E731
     shape = (2, cfg.action_horizon, cfg.action_dim)
     # 1 (the default, the paper's sampling): a_0 is the generator's N(0, I) draw, bit for bit
