@@ -152,12 +152,13 @@ def run(args: argparse.Namespace) -> dict:
         W2VLAClient(srv.grpc_address, "grpc", timeout_s=30.0) as client,
     ):
         client.connect()
+        cfg = dataclasses.replace(cfg, server_noise_scale=srv.engine.noise_scale)
         summary = evaluate(client, cfg, print_fn=pr)
     summary["checkpoint"] = str(ckpt)
     summary["server"] = "in-process w2vla_server (gRPC, 127.0.0.1)"
     summary["server_threads"] = torch.get_num_threads()
     summary["server_seed"] = args.seed
-    summary["noise_scale"] = srv.engine.noise_scale
+    summary["noise_scale"] = cfg.server_noise_scale
     summary["session_prefix"] = cfg.session_prefix or None
     return _with_priority(summary)
 

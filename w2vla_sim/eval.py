@@ -235,6 +235,9 @@ class EvalConfig:
     # The seed of the server the run talks to, where the caller knows it (w2vla-demo --seed): recorded in the run line
     # of `results`, so --resume refuses to continue a run made against another seed.
     server_seed: int | None = None
+    # The scale of the server's starting flow noise, where the caller knows it (w2vla-demo: its in-process server's
+    # `noise_scale`): recorded in the run line too, so --resume refuses to mix runs sampled differently.
+    server_noise_scale: float | None = None
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
@@ -593,6 +596,8 @@ def evaluate(
         run_id["session_prefix"] = cfg.session_prefix
     if cfg.server_seed is not None:
         run_id["server_seed"] = cfg.server_seed
+    if cfg.server_noise_scale is not None:
+        run_id["noise_scale"] = cfg.server_noise_scale
     done, out = _open_results(cfg, run_id)
     video = VideoWriter(cfg.video, spec.fps, cfg.video_scale) if cfg.video else None
     results: list[EpisodeResult] = []

@@ -430,6 +430,15 @@ def test_demo_seed_seeds_its_server_and_names_each_episodes_session(capsys, tmp_
     finally:
         torch.set_num_threads(threads)
     assert "server_seed" in capsys.readouterr().err
+    # and the starting noise: the bundled checkpoint's zero chunk, recorded; resuming with N(0, I) draws is refused
+    assert doc["noise_scale"] == 0.0 and json.loads(results.read_text().splitlines()[0])["run"]["noise_scale"] == 0.0
+    try:
+        assert demo.main(argv + ["--results", str(results), "--resume", "--noise-scale", "1"]) == 2
+    finally:
+        torch.set_num_threads(threads)
+    assert "noise_scale" in capsys.readouterr().err
+    assert demo.main(["--noise-scale", "1", "--server", "127.0.0.1:1", "--quiet"]) == 2
+    assert "w2vla-serve --noise-scale" in capsys.readouterr().err
 
 
 def test_the_command_lines_re_plan_every_4_actions_by_default():
