@@ -173,6 +173,7 @@ def reference_chunk(engine: Any, observations: list[Observation]) -> np.ndarray:
     batch = Batch(images=images, wrist_history=wrist, instructions=[last.instruction], state=state)
     ah = cfg.action_head
     noise = request_noise(request_seed(engine.cfg.seed, last.session_id, t), ah.action_horizon, ah.action_dim)
+    noise = noise * engine.noise_scale  # as the engine's worker scales it
     out = engine.model.predict_chunk(batch, num_steps=engine.num_steps, noise=noise[None].to(engine.device))
     out = out[0].float().cpu().numpy()
     return engine.action_norm.unnormalize(out) if engine.action_norm is not None else out

@@ -441,11 +441,18 @@ class FlowMatchingActionHead(nn.Module):
         if noise is not None:
             self._check_chunk("noise", noise, b)
             return n, noise.to(device=device, dtype=torch.float32)
+        return n, self.initial_chunk(b, device, generator)
+
+    def initial_chunk(
+        self, b: int, device: torch.device | str | None, generator: torch.Generator | None = None
+    ) -> torch.Tensor:
+        """a_0 for ``b`` samples when no noise is given: ``cfg.inference_noise_scale`` * N(0, I) drawn from
+        ``generator`` (on its device), (b, H, A) float32 on ``device``. Plain and RTC-guided sampling both start here."""
         gdev = _draw_device(generator, device)
         shape = (b, self.cfg.action_horizon, self.cfg.action_dim)
         a = torch.randn(shape, generator=generator, device=gdev, dtype=torch.float32).to(device)
         scale = self.cfg.inference_noise_scale
-        return n, a if scale == 1.0 else a * scale
+        return a if scale == 1.0 else a * scale
 
     def _euler(
         self,

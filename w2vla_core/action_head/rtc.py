@@ -178,18 +178,14 @@ def sample_guided(
     """A batch where sample i is RTC-guided by `guides[i]` (None: plain `head.sample`). Returns (B, H, A) float32.
 
     The samples of each mode run together over the same encoded context (B, L, C); `noise` (B, H, A) = a_0, drawn
-    from `generator` (times `inference_noise_scale`) when None.
+    from `generator` by `head.initial_chunk` when None.
     """
     b = context.shape[0]
     if len(guides) != b:
         raise ValueError(f"guides: expected one entry (Guide or None) per sample, {b}, got {len(guides)}")
     device = context.device
     h, a_dim = head.cfg.action_horizon, head.cfg.action_dim
-    if noise is None:
-        noise = torch.randn((b, h, a_dim), generator=generator, dtype=torch.float32)
-        if head.cfg.inference_noise_scale != 1.0:
-            noise = noise * head.cfg.inference_noise_scale
-    noise = noise.to(device)
+    noise = head.initial_chunk(b, device, generator) if noise is None else noise.to(device)
     out = torch.empty((b, h, a_dim), dtype=torch.float32, device=device)
     groups: dict[str, list[int]] = {}
     for i, g in enumerate(guides):

@@ -154,7 +154,7 @@ class _Request:
     clips: Mapping[str, np.ndarray]
     generation: int | None  # None: stateless (nothing is stored back)
     guide: Guide | None
-    noise: torch.Tensor | None  # (H, A) or None (drawn by the worker)
+    noise: torch.Tensor | None  # (H, A) seeded N(0, I) or None (drawn by the worker, which scales both by noise_scale)
     future: _ChunkFuture
     t_receipt: float
     t_enqueue: float
@@ -786,8 +786,6 @@ class Engine:
         noise = None
         if self.cfg.seed is not None:
             noise = request_noise(request_seed(self.cfg.seed, sid, obs.step), self.horizon, self.action_dim)
-            if self.noise_scale != 1.0:
-                noise = noise * self.noise_scale
         return _Request(
             request_id=rid,
             session_id=sid,
@@ -914,10 +912,12 @@ class Engine:
                 [
                     r.noise
                     if r.noise is not None
-                    else torch.randn((self.horizon, self.action_dim), generator=self._gen) * self.noise_scale
+                    else torch.randn((self.horizon, self.action_dim), generator=self._gen)
                     for r in reqs
                 ]
             )
+            if self.noise_scale != 1.0:  # one place for seeded and drawn noise alike
+                noise = noise * self.noise_scale
             self._sync()
             collate_ms = (time.perf_counter() - t0) * 1000.0
             norm, times = self.infer_staged(batch, noise=noise, guides=[r.guide for r in reqs])
