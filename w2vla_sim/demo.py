@@ -91,6 +91,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="scale of the in-process server's initial flow noise (w2vla-serve --noise-scale; default: the "
         "checkpoint's action_head.inference_noise_scale, 0 for the bundled one)",
     )
+    p.add_argument(
+        "--num-steps",
+        type=int,
+        default=None,
+        help="Euler steps of the in-process server's flow-matching head (w2vla-serve --num-steps; default: the "
+        "checkpoint's action_head.num_inference_steps, 2 for the bundled one)",
+    )
     add_eval_arguments(p, episodes=DEFAULT_EPISODES)
     p.add_argument("--log-level", default="WARNING")
     return p
@@ -114,6 +121,10 @@ def run(args: argparse.Namespace) -> dict:
         raise ValueError(
             "--noise-scale: sets the in-process server's; start a running one with w2vla-serve --noise-scale"
         )
+    if args.num_steps is not None and args.server:
+        raise ValueError("--num-steps: sets the in-process server's; start a running one with w2vla-serve --num-steps")
+    if args.num_steps is not None and args.num_steps < 1:
+        raise ValueError(f"--num-steps: expected >= 1, got {args.num_steps}")
     if args.seed is not None and args.server:
         raise ValueError(
             "--seed: seeds the in-process server; for a running one, start it with w2vla-serve --seed N and "
@@ -147,18 +158,24 @@ def run(args: argparse.Namespace) -> dict:
         )
     with (
         start_server(
-            ckpt=ckpt, transports=("grpc",), device=args.device, seed=args.seed, noise_scale=args.noise_scale
+            ckpt=ckpt,
+            transports=("grpc",),
+            device=args.device,
+            seed=args.seed,
+            noise_scale=args.noise_scale,
+            num_steps=args.num_steps,
         ) as srv,
         W2VLAClient(srv.grpc_address, "grpc", timeout_s=30.0) as client,
     ):
         client.connect()
-        cfg = dataclasses.replace(cfg, server_noise_scale=srv.engine.noise_scale)
+        cfg = dataclasses.replace(cfg, server_noise_scale=srv.engine.noise_scale, server_num_steps=srv.engine.num_steps)
         summary = evaluate(client, cfg, print_fn=pr)
     summary["checkpoint"] = str(ckpt)
     summary["server"] = "in-process w2vla_server (gRPC, 127.0.0.1)"
     summary["server_threads"] = torch.get_num_threads()
     summary["server_seed"] = args.seed
     summary["noise_scale"] = cfg.server_noise_scale
+    summary["num_steps"] = cfg.server_num_steps
     summary["session_prefix"] = cfg.session_prefix or None
     return _with_priority(summary)
 

@@ -238,6 +238,8 @@ class EvalConfig:
     # The scale of the server's starting flow noise, where the caller knows it (w2vla-demo: its in-process server's
     # `noise_scale`): recorded in the run line too, so --resume refuses to mix runs sampled differently.
     server_noise_scale: float | None = None
+    # Its Euler step count, where the caller knows it (w2vla-demo: `engine.num_steps`): recorded in the run line too.
+    server_num_steps: int | None = None
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
@@ -598,6 +600,8 @@ def evaluate(
         run_id["server_seed"] = cfg.server_seed
     if cfg.server_noise_scale is not None:
         run_id["noise_scale"] = cfg.server_noise_scale
+    if cfg.server_num_steps is not None:
+        run_id["num_steps"] = cfg.server_num_steps
     done, out = _open_results(cfg, run_id)
     video = VideoWriter(cfg.video, spec.fps, cfg.video_scale) if cfg.video else None
     results: list[EpisodeResult] = []

@@ -294,10 +294,12 @@ def test_flags_a_recipe_would_drop_are_refused_by_name(flags, tmp_path, capsys):
     assert not (tmp_path / "o").exists()
 
 
-def test_the_pick_place_recipe_ends_with_a_checkpoint_that_samples_from_the_zero_chunk(tmp_path):
+def test_the_pick_place_recipe_ends_with_a_checkpoint_that_samples_from_the_zero_chunk_in_2_steps(tmp_path):
     cfgs = rc.stage_configs(rc.load_recipe("metaworld-pick-place"), tmp_path / "d", tmp_path / "o")
     scales = [c.model.get("action_head", {}).get("inference_noise_scale", 1.0) for c in cfgs]
     assert scales == [1.0, 1.0, 0.0]  # inference only: the stages train the same; the last one's config ships
+    steps = [c.model.get("action_head", {}).get("num_inference_steps") for c in cfgs]
+    assert steps == [None, None, 2]  # 2 Euler steps from the zero chunk (docs/demo.md has the measurement)
     assert [c.model["action_head"]["action_horizon"] for c in cfgs] == [16, 16, 16]
 
 

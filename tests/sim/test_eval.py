@@ -202,6 +202,8 @@ def test_the_bundled_checkpoint_serves_the_same_chunk_for_the_same_observation(s
 
     eng = server.engine
     assert eng.noise_scale == 0.0 and eng.model.cfg.action_head.inference_noise_scale == 0.0
+    # and in 2 Euler steps (docs/demo.md: at 80 ms of latency 2 steps solved more layouts than 4)
+    assert eng.num_steps == 2 and eng.model.cfg.action_head.num_inference_steps == 2
     chunks = []
     for _ in range(2):
         sid = eng.create_session().session_id
@@ -439,6 +441,17 @@ def test_demo_seed_seeds_its_server_and_names_each_episodes_session(capsys, tmp_
     assert "noise_scale" in capsys.readouterr().err
     assert demo.main(["--noise-scale", "1", "--server", "127.0.0.1:1", "--quiet"]) == 2
     assert "w2vla-serve --noise-scale" in capsys.readouterr().err
+    # and the Euler steps: the bundled checkpoint's 2, recorded; resuming with another count is refused
+    assert doc["num_steps"] == 2 and json.loads(results.read_text().splitlines()[0])["run"]["num_steps"] == 2
+    try:
+        assert demo.main(argv + ["--results", str(results), "--resume", "--num-steps", "4"]) == 2
+    finally:
+        torch.set_num_threads(threads)
+    assert "num_steps" in capsys.readouterr().err
+    assert demo.main(["--num-steps", "4", "--server", "127.0.0.1:1", "--quiet"]) == 2
+    assert "w2vla-serve --num-steps" in capsys.readouterr().err
+    assert demo.main(["--num-steps", "0", "--quiet"]) == 2
+    assert "--num-steps: expected >= 1, got 0" in capsys.readouterr().err
 
 
 def test_the_command_lines_re_plan_every_4_actions_by_default():
