@@ -432,24 +432,18 @@ def test_demo_seed_seeds_its_server_and_names_each_episodes_session(capsys, tmp_
     finally:
         torch.set_num_threads(threads)
     assert "server_seed" in capsys.readouterr().err
-    # and the starting noise: the bundled checkpoint's zero chunk, recorded; resuming with N(0, I) draws is refused
-    assert doc["noise_scale"] == 0.0 and json.loads(results.read_text().splitlines()[0])["run"]["noise_scale"] == 0.0
-    try:
-        assert demo.main(argv + ["--results", str(results), "--resume", "--noise-scale", "1"]) == 2
-    finally:
-        torch.set_num_threads(threads)
-    assert "noise_scale" in capsys.readouterr().err
-    assert demo.main(["--noise-scale", "1", "--server", "127.0.0.1:1", "--quiet"]) == 2
-    assert "w2vla-serve --noise-scale" in capsys.readouterr().err
-    # and the Euler steps: the bundled checkpoint's 2, recorded; resuming with another count is refused
-    assert doc["num_steps"] == 2 and json.loads(results.read_text().splitlines()[0])["run"]["num_steps"] == 2
-    try:
-        assert demo.main(argv + ["--results", str(results), "--resume", "--num-steps", "4"]) == 2
-    finally:
-        torch.set_num_threads(threads)
-    assert "num_steps" in capsys.readouterr().err
-    assert demo.main(["--num-steps", "4", "--server", "127.0.0.1:1", "--quiet"]) == 2
-    assert "w2vla-serve --num-steps" in capsys.readouterr().err
+    # and the starting noise (the bundled checkpoint's zero chunk) and Euler steps (its 2): recorded, and resuming
+    # with another value is refused; both set the in-process server's, so with --server they are refused
+    run = json.loads(results.read_text().splitlines()[0])["run"]
+    for key, flag, have, other in (("noise_scale", "--noise-scale", 0.0, "1"), ("num_steps", "--num-steps", 2, "4")):
+        assert doc[key] == have and run[key] == have
+        try:
+            assert demo.main(argv + ["--results", str(results), "--resume", flag, other]) == 2
+        finally:
+            torch.set_num_threads(threads)
+        assert key in capsys.readouterr().err
+        assert demo.main([flag, other, "--server", "127.0.0.1:1", "--quiet"]) == 2
+        assert f"w2vla-serve {flag}" in capsys.readouterr().err
     assert demo.main(["--num-steps", "0", "--quiet"]) == 2
     assert "--num-steps: expected >= 1, got 0" in capsys.readouterr().err
 
