@@ -117,12 +117,9 @@ def run(args: argparse.Namespace) -> dict:
     from w2vla_sim.eval import config_from_args, evaluate
 
     cfg = config_from_args(args)
-    if args.noise_scale is not None and args.server:
-        raise ValueError(
-            "--noise-scale: sets the in-process server's; start a running one with w2vla-serve --noise-scale"
-        )
-    if args.num_steps is not None and args.server:
-        raise ValueError("--num-steps: sets the in-process server's; start a running one with w2vla-serve --num-steps")
+    for flag, value in (("--noise-scale", args.noise_scale), ("--num-steps", args.num_steps)):
+        if value is not None and args.server:
+            raise ValueError(f"{flag}: sets the in-process server's; start a running one with w2vla-serve {flag}")
     if args.num_steps is not None and args.num_steps < 1:
         raise ValueError(f"--num-steps: expected >= 1, got {args.num_steps}")
     if args.seed is not None and args.server:
